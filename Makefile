@@ -1,0 +1,41 @@
+# Set-up and entry points. `make demo` and `make test` work in a fresh clone with only python3, gcc, make.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+INSTALLED := $(VENV)/.installed
+PYX := $(wildcard hil/*.pyx drivers/*.pyx estimator_cy/*.pyx virtual_servo/*.pyx)
+BUILT := $(VENV)/.built
+DEMO_OUT ?= runs/demo
+DEMO_SCENARIO ?= thesis7-self-correcting-sine
+
+.PHONY: install build demo test bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+$(INSTALLED): $(BIN)/python pyproject.toml setup.py
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet "setuptools>=68" wheel "Cython>=3.0" "numpy>=1.24"
+	$(BIN)/python -m pip install --quiet --no-build-isolation -e ".[test]"
+	touch $@ $(BUILT)
+
+# Rebuild the compiled kernels in place whenever a .pyx/.pxd changes.
+$(BUILT): $(INSTALLED) $(PYX) $(wildcard */*.pxd)
+	$(BIN)/python setup.py --quiet build_ext --inplace
+	touch $@
+
+install: $(INSTALLED)
+build: $(BUILT)
+
+demo: build
+	$(BIN)/hil run $(DEMO_SCENARIO) --out $(DEMO_OUT)
+
+test: build
+	$(BIN)/python -m pytest
+
+bench: build
+	$(BIN)/python bench/run_all.py
+
+clean:
+	rm -rf build runs $(VENV) *.egg-info
+	find . -name '*.so' -path './[hdev]*' -delete

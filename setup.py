@@ -1,0 +1,43 @@
+"""Build the Cython kernels. Every ``*.pyx`` under the import packages is compiled.
+
+Portable flags only: ``-O3`` without ``-march=native``. Set ``SMITH_HIL_NATIVE=1`` to add
+``-march=native`` for a local, non-distributable build.
+"""
+import glob
+import os
+
+import numpy
+from Cython.Build import cythonize
+from setuptools import Extension, setup
+
+PACKAGES = ("hil", "drivers", "estimator_cy", "virtual_servo")
+compile_args = ["-O3"]
+if os.environ.get("SMITH_HIL_NATIVE") == "1":
+    compile_args.append("-march=native")
+
+extensions = []
+for pkg in PACKAGES:
+    for pyx in sorted(glob.glob(os.path.join(pkg, "*.pyx"))):
+        name = pyx[:-4].replace(os.sep, ".")
+        extensions.append(
+            Extension(
+                name,
+                [pyx],
+                include_dirs=[numpy.get_include()],
+                define_macros=[("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")],
+                extra_compile_args=compile_args,
+            )
+        )
+
+setup(
+    ext_modules=cythonize(
+        extensions,
+        language_level=3,
+        compiler_directives={
+            "boundscheck": False,
+            "wraparound": False,
+            "cdivision": True,
+            "initializedcheck": False,
+        },
+    )
+)

@@ -39,3 +39,10 @@ bench: build
 clean:
 	rm -rf build runs $(VENV) *.egg-info
 	find . -name '*.so' -path './[hdev]*' -delete
+
+# The vcan tier on its own (docs/vcan.md): set-up (apt-get when needed), then tests/vcan
+# on the host's vcan0 or inside a user-mode-linux guest.
+.PHONY: test-vcan
+test-vcan: build
+	bash tools/vcan/setup.sh
+	$(BIN)/python tools/vcan/run_in_vcan.py --timeout 240 -- $(BIN)/python -m pytest tests/vcan -v -p no:cacheprovider

@@ -1,0 +1,178 @@
+"""The drive abstraction every backend implements.
+
+A session talks to a drive through :class:`Drive` only. The public methods own the state checks,
+force clamping, timeouts and logging; a backend fills the small private hooks (``_open``,
+``_enable``, ``_sample``, ``_command``, ``_disable``, ``_close``), as python-can's ``BusABC``
+does with ``recv``/``_recv_internal``.
+
+The cycle contract, the same for every backend: :meth:`Drive.sample` is the cycle boundary (on
+CANopen, the SYNC). The drive applies the force latched by the previous :meth:`Drive.command`
+over the period that just ended, then reports its state sampled at the boundary. The first
+sample after :meth:`Drive.enable` reports the initial state without advancing.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+log = logging.getLogger("drivers")
+
+
+class DriveError(RuntimeError):
+    """A drive problem that ends a session; ``reason`` is a short machine-readable tag."""
+
+    reason = "drive_error"
+
+
+class DriveTimeout(DriveError):
+    """The drive did not answer in time (no feedback, SDO timeout, heartbeat lost)."""
+
+    reason = "drive_timeout"
+
+
+class DriveFault(DriveError):
+    """The drive reported a fault (EMCY, fault bit in the statusword)."""
+
+    reason = "drive_fault"
+
+    def __init__(self, message: str, error_code: int = 0) -> None:
+        super().__init__(message)
+        self.error_code = error_code
+
+
+@dataclass(slots=True)
+class Feedback:
+    """One cycle's drive state, sampled at the cycle boundary.
+
+    position_m: encoder position [m]; velocity_m_s: drive-reported velocity [m/s] (nan if the
+    drive does not report it); force_actual_N: force the drive applied [N]; contact_force_N: the
+    true external force [N] where an emulated plant knows it, else nan; fresh: False when this
+    cycle's feedback did not arrive and the values are the previous ones.
+    """
+
+    position_m: float = 0.0
+    velocity_m_s: float = math.nan
+    force_actual_N: float = 0.0
+    contact_force_N: float = math.nan
+    statusword: int = 0
+    error_code: int = 0
+    fresh: bool = True
+
+
+class Drive(ABC):
+    """A servo drive in cyclic synchronous force (torque) mode.
+
+    Lifecycle: ``open()`` (connect, configure) -> ``enable()`` (to Operation Enabled) ->
+    cycles of ``sample()``/``command(force)`` -> ``disable()`` -> ``close()``. ``disable`` and
+    ``close`` are safe to call in any state and more than once; a context manager calls both.
+    """
+
+    #: registry name of the backend
+    kind = "abstract"
+
+    def __init__(self, sample_time_s: float, force_limit_N: float) -> None:
+        if not sample_time_s > 0:
+            raise ValueError(f"sample_time_s must be > 0, got {sample_time_s}")
+        self.sample_time_s = sample_time_s
+        self.force_limit_N = force_limit_N
+        self.is_open = False
+        self.enabled = False
+        self.cycles = 0
+        self.last_feedback = Feedback()
+
+    # -- public API ---------------------------------------------------------------------
+    def open(self) -> None:
+        if self.is_open:
+            return
+        self._open()
+        self.is_open = True
+        log.debug("%s drive opened", self.kind)
+
+    def enable(self) -> None:
+        if not self.is_open:
+            self.open()
+        self._enable()
+        self.enabled = True
+        self.cycles = 0
+        log.info("%s drive enabled (Operation Enabled)", self.kind)
+
+    def sample(self) -> Feedback:
+        """Cycle boundary: advance the drive one period and return its sampled state."""
+        if not self.enabled:
+            raise DriveError("sample() on a drive that is not enabled")
+        fb = self._sample()
+        self.last_feedback = fb
+        self.cycles += 1
+        return fb
+
+    def command(self, force_N: float) -> float:
+        """Latch the force [N] for the next period; returns the force after clamping."""
+        if not self.enabled:
+            raise DriveError("command() on a drive that is not enabled")
+        if not math.isfinite(force_N):
+            force_N = 0.0
+        lim = self.force_limit_N
+        f = lim if force_N > lim else (-lim if force_N < -lim else force_N)
+        self._command(f)
+        return f
+
+    def disable(self) -> None:
+        """Force to zero and leave Operation Enabled; never raises for a drive already gone."""
+        if not self.is_open:
+            return
+        was = self.enabled
+        self.enabled = False
+        try:
+            self._disable()
+        except Exception as exc:  # the session is ending; report and carry on
+            log.warning("%s drive: disable failed: %s", self.kind, exc)
+        if was:
+            log.info("%s drive disabled", self.kind)
+
+    def close(self) -> None:
+        if not self.is_open:
+            return
+        self.disable()
+        try:
+            self._close()
+        finally:
+            self.is_open = False
+
+    def fault_reset(self) -> None:
+        """Clear a drive fault (CiA 402 controlword bit 7)."""
+        self._fault_reset()
+
+    def truth(self) -> dict:
+        """Emulator-only ground truth (true position, contact force); empty for real drives."""
+        return {}
+
+    def __enter__(self) -> "Drive":
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- backend hooks ------------------------------------------------------------------
+    @abstractmethod
+    def _open(self) -> None: ...
+
+    @abstractmethod
+    def _enable(self) -> None: ...
+
+    @abstractmethod
+    def _sample(self) -> Feedback: ...
+
+    @abstractmethod
+    def _command(self, force_N: float) -> None: ...
+
+    @abstractmethod
+    def _disable(self) -> None: ...
+
+    def _close(self) -> None:
+        pass
+
+    def _fault_reset(self) -> None:
+        pass

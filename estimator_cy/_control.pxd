@@ -1,0 +1,32 @@
+# Per-sample controller kernels, shared with hil._cycle by cimport.
+
+cdef class RobotSide:
+    cdef public double ts, mn, gv, gd
+    cdef public bint dob_enabled
+    cdef public double rfob_bias, rfob_ripple, rfob_period, rfob_viscous
+    cdef public double av, ad
+    cdef public double x_prev, v, z, f_prev, f_dis, f_ext_est
+    cdef bint first
+    cdef void measure(self, double x) noexcept nogil
+    cdef double actuate(self, double u_d, double force_limit) noexcept nogil
+
+
+cdef class MasterSide:
+    cdef public int kind
+    cdef public double ts, mn, kp, kv, gc, gv
+    cdef public bint match_velocity_filter
+    cdef public double ac, av
+    cdef double[::1] hist_x
+    cdef double[::1] hist_v
+    cdef Py_ssize_t hist_len, head, count
+    cdef public double x_m, v_m, zc, ufp, um, uf, x_d, v_d
+    cdef public double u, u_prev, u_prev2
+    cdef public double x_pred, v_pred, d_cdob, u_f, y_f
+    cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil
+    cdef double step(self, double x_fb, double v_fb, double x_ref, double v_ref,
+                     double delay_s) noexcept nogil
+
+
+cdef class DelayShaper:
+    cdef public double value, target, max_step, lo, hi
+    cdef double update(self, double raw, bint accept) noexcept nogil

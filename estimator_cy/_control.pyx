@@ -1,0 +1,265 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True, initializedcheck=False
+"""Per-sample controller math (compiled): robot-side DOB/RFOB, master-side PD, Smith, CDOB.
+
+Discrete first-order low-pass used throughout: y_k = y_{k-1} + a (x_k - y_{k-1}),
+a = g Ts / (1 + g Ts), with the cutoff g in rad/s. Units are SI (m, s, N, kg).
+"""
+from libc.math cimport sin, floor, M_PI, isfinite
+import numpy as np
+
+KIND_NONE = 0
+KIND_SMITH = 1
+KIND_CDOB = 2
+KIND_SMITH_ADAPTIVE = 3
+KINDS = {"none": KIND_NONE, "smith": KIND_SMITH, "cdob": KIND_CDOB,
+         "smith_adaptive": KIND_SMITH_ADAPTIVE}
+
+
+cpdef double lpf_coefficient(double cutoff_rad_s, double ts):
+    """The low-pass coefficient a = g Ts / (1 + g Ts) for cutoff g [rad/s] and period Ts [s]."""
+    return cutoff_rad_s * ts / (1.0 + cutoff_rad_s * ts)
+
+
+cdef class LowPass:
+    """First-order low-pass filter y_k = y_{k-1} + a (x_k - y_{k-1})."""
+    cdef public double a, y
+
+    def __init__(self, double cutoff_rad_s, double ts, double y0=0.0):
+        self.a = lpf_coefficient(cutoff_rad_s, ts)
+        self.y = y0
+
+    cpdef double step(self, double x):
+        self.y += self.a * (x - self.y)
+        return self.y
+
+
+cdef class RobotSide:
+    """Robot side of the loop: pseudo-derivative velocity, DOB, reaction force observer.
+
+    measure(x [m]) updates v [m/s], the DOB output f_dis [N] and the reaction force estimate
+    f_ext_est [N]; actuate(u_d [N]) returns the force to apply, u_d + f_dis, clamped.
+    """
+
+    def __init__(self, double ts, double mass_kg, double velocity_cutoff_rad_s,
+                 double dob_cutoff_rad_s, bint dob_enabled=True, double rfob_bias_N=0.0,
+                 double rfob_ripple_N=0.0, double rfob_ripple_period_m=0.02,
+                 double rfob_viscous_Ns_per_m=0.0):
+        self.ts = ts
+        self.mn = mass_kg
+        self.gv = velocity_cutoff_rad_s
+        self.gd = dob_cutoff_rad_s
+        self.dob_enabled = dob_enabled
+        self.rfob_bias = rfob_bias_N
+        self.rfob_ripple = rfob_ripple_N
+        self.rfob_period = rfob_ripple_period_m
+        self.rfob_viscous = rfob_viscous_Ns_per_m
+        self.av = lpf_coefficient(velocity_cutoff_rad_s, ts)
+        self.ad = lpf_coefficient(dob_cutoff_rad_s, ts)
+        self.reset()
+
+    def reset(self):
+        self.first = True
+        self.x_prev = 0.0
+        self.v = 0.0
+        self.z = 0.0
+        self.f_prev = 0.0
+        self.f_dis = 0.0
+        self.f_ext_est = 0.0
+
+    cdef void measure(self, double x) noexcept nogil:
+        cdef double c = self.mn * self.gd, model
+        if self.first:
+            # Start the DOB from the identified idle disturbance, so that the motor is not
+            # pushed by the magnet bias while the observer converges.
+            self.x_prev = x
+            self.first = False
+            model = self.rfob_bias + self.rfob_ripple * sin(2.0 * M_PI * x / self.rfob_period)
+            self.z = -model
+            self.f_prev = -model if self.dob_enabled else 0.0
+        self.v += self.av * ((x - self.x_prev) / self.ts - self.v)
+        self.x_prev = x
+        self.z += self.ad * ((self.f_prev + c * self.v) - self.z)
+        # f_dis = LPF(f - Mn a): minus the total disturbance, the force that cancels it.
+        self.f_dis = self.z - c * self.v
+        model = self.rfob_bias + self.rfob_ripple * sin(2.0 * M_PI * x / self.rfob_period) \
+            - self.rfob_viscous * self.v
+        self.f_ext_est = -self.f_dis - model
+
+    cdef double actuate(self, double u_d, double force_limit) noexcept nogil:
+        cdef double f = u_d
+        if self.dob_enabled:
+            f += self.f_dis
+        if not isfinite(f):
+            f = 0.0
+        if f > force_limit:
+            f = force_limit
+        elif f < -force_limit:
+            f = -force_limit
+        self.f_prev = f
+        return f
+
+    def py_step(self, double x, double u_d, double force_limit=1e12):
+        """Python entry for tests: measure(x) then actuate(u_d); returns the applied force [N]."""
+        self.measure(x)
+        return self.actuate(u_d, force_limit)
+
+
+cdef class MasterSide:
+    """Master side: PD (acceleration form) on a delay-compensated prediction.
+
+    kind: 0 none (x_pred = x_fb), 1 smith, 2 cdob, 3 smith_adaptive (Smith with the delay passed
+    in every step). The CDOB and the estimator signals u_f, y_f [N] are computed in every kind.
+    The Smith model history is a ring buffer read at an arbitrary past time (linear
+    interpolation between samples).
+    """
+
+    def __init__(self, int kind, double ts, double mass_kg, double kp, double kv,
+                 double cdob_cutoff_rad_s, double history_s, double velocity_cutoff_rad_s=1000.0,
+                 bint match_velocity_filter=True):
+        if kind not in (0, 1, 2, 3):
+            raise ValueError(f"kind must be 0..3, got {kind}")
+        self.kind = kind
+        self.ts = ts
+        self.mn = mass_kg
+        self.kp = kp
+        self.kv = kv
+        self.gc = cdob_cutoff_rad_s
+        self.gv = velocity_cutoff_rad_s
+        self.match_velocity_filter = match_velocity_filter
+        self.ac = lpf_coefficient(cdob_cutoff_rad_s, ts)
+        self.av = lpf_coefficient(velocity_cutoff_rad_s, ts)
+        self.hist_len = <Py_ssize_t>(history_s / ts) + 2
+        self.hist_x = np.zeros(self.hist_len)
+        self.hist_v = np.zeros(self.hist_len)
+        self.reset()
+
+    def reset(self):
+        self.hist_x[:] = 0.0
+        self.hist_v[:] = 0.0
+        self.head = 0
+        self.count = 1
+        self.x_m = 0.0
+        self.v_m = 0.0
+        self.zc = 0.0
+        self.ufp = 0.0
+        self.um = 0.0
+        self.uf = 0.0
+        self.x_d = 0.0
+        self.v_d = 0.0
+        self.u = 0.0
+        self.u_prev = 0.0
+        self.u_prev2 = 0.0
+        self.x_pred = 0.0
+        self.v_pred = 0.0
+        self.d_cdob = 0.0
+        self.u_f = 0.0
+        self.y_f = 0.0
+
+    cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil:
+        """Model position (or velocity) ``delay_samples`` samples ago, interpolated."""
+        cdef double d = delay_samples, frac, a, b
+        cdef Py_ssize_t i0, n = self.hist_len, maxd = self.count - 1
+        cdef double[::1] h = self.hist_v if velocity else self.hist_x
+        if d < 0.0 or not isfinite(d):
+            d = 0.0
+        if d > maxd:
+            d = maxd
+        i0 = <Py_ssize_t>floor(d)
+        frac = d - i0
+        a = h[(self.head - i0 + n) % n]
+        if frac == 0.0:
+            return a
+        b = h[(self.head - i0 - 1 + 2 * n) % n]
+        return a + frac * (b - a)
+
+    def model_history(self, double delay_s):
+        """Python entry: (x_m, v_m) of the Smith model ``delay_s`` seconds ago."""
+        d = delay_s / self.ts
+        return self.history_at(d, False), self.history_at(d, True)
+
+    cdef double step(self, double x_fb, double v_fb, double x_ref, double v_ref,
+                     double delay_s) noexcept nogil:
+        cdef double ts = self.ts, c = self.mn * self.gc, up = self.u_prev, d, um_in
+        cdef double dsamp
+        # Nominal model 1/(Mn s^2), exact under a zero-order hold of u_{k-1}.
+        self.x_m += self.v_m * ts + 0.5 * up / self.mn * ts * ts
+        self.v_m += up / self.mn * ts
+        self.head = (self.head + 1) % self.hist_len
+        self.hist_x[self.head] = self.x_m
+        self.hist_v[self.head] = self.v_m
+        if self.count < self.hist_len:
+            self.count += 1
+        # CDOB: d = LPF_gc(u + Mn gc v_fb) - Mn gc v_fb ~ LPF(u(t) - u(t - T)).
+        self.zc += self.ac * ((up + c * v_fb) - self.zc)
+        d = self.zc - c * v_fb
+        self.d_cdob = d
+        self.x_d += self.v_d * ts + 0.5 * d / self.mn * ts * ts
+        self.v_d += d / self.mn * ts
+        # Estimator inputs: y_f = LPF_gc(u) - d ~ LPF_gc(u(t - T)); u_f goes through the same
+        # chain the feedback went through (half-sample difference quotient, velocity filter).
+        self.ufp += self.ac * (up - self.ufp)
+        self.y_f = self.ufp - d
+        if self.match_velocity_filter:
+            um_in = 0.5 * (up + self.u_prev2)
+            self.um += self.av * (um_in - self.um)
+            self.uf += self.ac * (self.um - self.uf)
+            self.u_f = self.uf
+        else:
+            self.u_f = self.ufp
+        # Prediction.
+        if self.kind == 1 or self.kind == 3:
+            dsamp = delay_s / ts
+            self.x_pred = x_fb + self.x_m - self.history_at(dsamp, False)
+            self.v_pred = v_fb + self.v_m - self.history_at(dsamp, True)
+        elif self.kind == 2:
+            self.x_pred = x_fb + self.x_d
+            self.v_pred = v_fb + self.v_d
+        else:
+            self.x_pred = x_fb
+            self.v_pred = v_fb
+        self.u = self.mn * (self.kp * (x_ref - self.x_pred) + self.kv * (v_ref - self.v_pred))
+        if not isfinite(self.u):
+            self.u = 0.0
+        self.u_prev2 = self.u_prev
+        self.u_prev = self.u
+        return self.u
+
+    def py_step(self, double x_fb, double v_fb, double x_ref, double v_ref, double delay_s):
+        """Python entry for tests; returns u [N]."""
+        return self.step(x_fb, v_fb, x_ref, v_ref, delay_s)
+
+
+cdef class DelayShaper:
+    """Gate, hold and rate-limit a raw delay estimate [s] before it reaches the Smith predictor.
+
+    update(raw, accept): when accept and raw is finite, raw (clamped to [lo, hi]) becomes the
+    target; otherwise the last target is held. The output moves toward the target by at most
+    ``max_rate_s_per_s * ts`` per step.
+    """
+
+    def __init__(self, double initial_s, double max_rate_s_per_s, double ts, double lo=0.0,
+                 double hi=1e9):
+        self.value = initial_s
+        self.target = initial_s
+        self.max_step = max_rate_s_per_s * ts
+        self.lo = lo
+        self.hi = hi
+
+    cdef double update(self, double raw, bint accept) noexcept nogil:
+        cdef double step
+        if accept and isfinite(raw):
+            if raw < self.lo:
+                raw = self.lo
+            if raw > self.hi:
+                raw = self.hi
+            self.target = raw
+        step = self.target - self.value
+        if step > self.max_step:
+            step = self.max_step
+        elif step < -self.max_step:
+            step = -self.max_step
+        self.value += step
+        return self.value
+
+    def py_update(self, double raw, bint accept=True):
+        return self.update(raw, accept)

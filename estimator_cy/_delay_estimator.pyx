@@ -1,0 +1,652 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True, initializedcheck=False
+"""Round-trip delay estimator: lag of maximum Pearson correlation, O(L) per sample (compiled kernel).
+
+``u`` is the master's filtered force ``u_f[k]``, ``y`` the reconstruction ``y_f[k] ~ u_f[k - D]``.
+For ``n = min_lag .. max_lag`` (samples)::
+
+    r(n) = Pearson(u[k-n-W+1 .. k-n], y[k-W+1 .. k])
+
+and the estimate is ``argmax r`` plus a parabolic sub-sample offset. The gates and conventions are
+those of :mod:`estimator_cy.reference` (the naive O(W L) oracle), which documents them in full.
+
+How it stays O(L) per sample and accurate
+-----------------------------------------
+* Ring buffers (stored twice, back to back, so that any run of consecutive samples is contiguous and
+  lag ``n`` is simply ``base + n``): u of length ``W + max_lag + 1``, y of length ``W + 1``.
+* The u-window of lag ``n`` at step ``k`` is the lag-0 u-window of step ``k - n``, so the lag-0
+  window's running sums are turned, once per step, into two per-step coefficients
+  ``A = W / sqrt(W Suu - Su^2)`` and ``B = Su / sqrt(W Suu - Su^2)`` kept in a ring of length
+  ``max_lag + 1`` (nan when that window is flat). Then
+  ``r(n) = (A[k-n] C[n] - B[k-n] Sy) / sqrt(W Syy - Sy^2)``, no square root per lag.
+* Cross sums ``C[n] = sum_i u[k-n-i] y[k-i]`` (i < W): per step add ``u[k-n] y[k]`` and remove
+  ``u[k-n-W] y[k-W]``; the add/remove, the Pearson numerator and the running maximum are one fused
+  SIMD pass (SSE2, the x86-64 baseline; plain C elsewhere).
+* Offset removal: samples are stored minus a reference offset per channel (the window mean when the
+  sums are (re)built). Every ``W`` samples the window sums are recomputed exactly and, if a
+  channel's window mean has wandered beyond one standard deviation, the offset is moved to that mean:
+  the buffers are shifted and every sum is re-expressed analytically
+  (``C' = C - b Su - a Sy + W a b`` etc.), O(W + L). So a DC offset of 1e6 costs no precision.
+* Drift control: every ``recompute_every`` samples one lag's ``C[n]`` is recomputed exactly from the
+  buffers (cycling through the lags), and the window sums exactly every ``W`` samples.
+* Non-finite input: the sample is stored as 0 (harmless) and the incremental sums are frozen; once
+  the last bad sample has left the history the windows span, everything is rebuilt exactly from
+  the buffers (O(W L), once), so nothing is poisoned. The same rebuild ends the warm-up.
+"""
+import numpy as np
+
+from cpython.mem cimport PyMem_Malloc, PyMem_Free
+from libc.math cimport sqrt, isfinite, isnan, NAN, INFINITY
+from libc.string cimport memset
+
+from estimator_cy.reference import (
+    DEFAULT_AMBIGUITY_MIN_SEPARATION as _DEFAULT_SEP,
+    REASONS as _REASONS,
+    validate_params as _validate_params,
+)
+
+cdef extern from *:
+    """
+    #include <math.h>
+    #if defined(__SSE2__) || defined(_M_X64) || (defined(_M_IX86_FP) && _M_IX86_FP >= 2)
+    #include <emmintrin.h>
+    #define SHE_SSE2 1
+    #else
+    #define SHE_SSE2 0
+    #endif
+    #define SHE_BLOCK 32
+    /* A window whose variance is at the rounding level of its running sums is flat whatever
+       min_variance says: W Suu - Su^2 <= SHE_NUM_FLAT W Suu (std below ~3e-6 of the rms about the
+       current offset). After re-centring |mean| <= std, so it never fires on a window that is not
+       flat. */
+    #define SHE_NUM_FLAT 1e-11
+
+    /* sum_i a[i] b[i], several independent accumulators */
+    static double she_dot(const double* a, const double* b, Py_ssize_t n) {
+        Py_ssize_t i = 0;
+        double s;
+    #if SHE_SSE2
+        __m128d s0 = _mm_setzero_pd(), s1 = s0, s2 = s0, s3 = s0;
+        for (; i + 8 <= n; i += 8) {
+            s0 = _mm_add_pd(s0, _mm_mul_pd(_mm_loadu_pd(a + i), _mm_loadu_pd(b + i)));
+            s1 = _mm_add_pd(s1, _mm_mul_pd(_mm_loadu_pd(a + i + 2), _mm_loadu_pd(b + i + 2)));
+            s2 = _mm_add_pd(s2, _mm_mul_pd(_mm_loadu_pd(a + i + 4), _mm_loadu_pd(b + i + 4)));
+            s3 = _mm_add_pd(s3, _mm_mul_pd(_mm_loadu_pd(a + i + 6), _mm_loadu_pd(b + i + 6)));
+        }
+        s0 = _mm_add_pd(_mm_add_pd(s0, s1), _mm_add_pd(s2, s3));
+        s = _mm_cvtsd_f64(_mm_add_sd(s0, _mm_unpackhi_pd(s0, s0)));
+    #else
+        double t0 = 0.0, t1 = 0.0, t2 = 0.0, t3 = 0.0;
+        for (; i + 4 <= n; i += 4) {
+            t0 += a[i] * b[i]; t1 += a[i + 1] * b[i + 1];
+            t2 += a[i + 2] * b[i + 2]; t3 += a[i + 3] * b[i + 3];
+        }
+        s = (t0 + t1) + (t2 + t3);
+    #endif
+        for (; i < n; ++i) s += a[i] * b[i];
+        return s;
+    }
+
+    /* *s = sum a[i], *ss = sum a[i]^2 */
+    static void she_sums(const double* a, Py_ssize_t n, double* s_out, double* ss_out) {
+        Py_ssize_t i = 0;
+        double s, ss;
+    #if SHE_SSE2
+        __m128d p0 = _mm_setzero_pd(), p1 = p0, q0 = p0, q1 = p0;
+        for (; i + 4 <= n; i += 4) {
+            __m128d x0 = _mm_loadu_pd(a + i), x1 = _mm_loadu_pd(a + i + 2);
+            p0 = _mm_add_pd(p0, x0); p1 = _mm_add_pd(p1, x1);
+            q0 = _mm_add_pd(q0, _mm_mul_pd(x0, x0)); q1 = _mm_add_pd(q1, _mm_mul_pd(x1, x1));
+        }
+        p0 = _mm_add_pd(p0, p1); q0 = _mm_add_pd(q0, q1);
+        s = _mm_cvtsd_f64(_mm_add_sd(p0, _mm_unpackhi_pd(p0, p0)));
+        ss = _mm_cvtsd_f64(_mm_add_sd(q0, _mm_unpackhi_pd(q0, q0)));
+    #else
+        double s0 = 0.0, s1 = 0.0, q0 = 0.0, q1 = 0.0;
+        for (; i + 2 <= n; i += 2) {
+            s0 += a[i]; s1 += a[i + 1]; q0 += a[i] * a[i]; q1 += a[i + 1] * a[i + 1];
+        }
+        s = s0 + s1; ss = q0 + q1;
+    #endif
+        for (; i < n; ++i) { s += a[i]; ss += a[i] * a[i]; }
+        *s_out = s; *ss_out = ss;
+    }
+
+    /* C[j] += un[j] yk - uo[j] yo */
+    static void she_update(double* C, const double* un, const double* uo,
+                           double yk, double yo, Py_ssize_t L) {
+        Py_ssize_t j = 0;
+    #if SHE_SSE2
+        const __m128d vyk = _mm_set1_pd(yk), vyo = _mm_set1_pd(yo);
+        for (; j + 4 <= L; j += 4) {
+            __m128d c0 = _mm_loadu_pd(C + j), c1 = _mm_loadu_pd(C + j + 2);
+            c0 = _mm_add_pd(c0, _mm_sub_pd(_mm_mul_pd(_mm_loadu_pd(un + j), vyk),
+                                           _mm_mul_pd(_mm_loadu_pd(uo + j), vyo)));
+            c1 = _mm_add_pd(c1, _mm_sub_pd(_mm_mul_pd(_mm_loadu_pd(un + j + 2), vyk),
+                                           _mm_mul_pd(_mm_loadu_pd(uo + j + 2), vyo)));
+            _mm_storeu_pd(C + j, c0); _mm_storeu_pd(C + j + 2, c1);
+        }
+    #endif
+        for (; j < L; ++j) C[j] = C[j] + (un[j] * yk - uo[j] * yo);
+    }
+
+    /* Fused: C update, raw[j] = A[j] C[j] - B[j] Sy (nan for flat u-windows), per-block maxima in
+       bmax[], argmax (first index of the maximum) returned, -1 when every raw is nan. */
+    static Py_ssize_t she_update_eval(double* C, const double* un, const double* uo,
+                                      double yk, double yo, const double* A, const double* B,
+                                      double Sy, double* raw, double* bmax, Py_ssize_t L,
+                                      double* best_out) {
+        double best = -INFINITY;
+        Py_ssize_t bestblk = -1, b, nb = (L + SHE_BLOCK - 1) / SHE_BLOCK;
+    #if SHE_SSE2
+        const __m128d vyk = _mm_set1_pd(yk), vyo = _mm_set1_pd(yo), vsy = _mm_set1_pd(Sy);
+    #endif
+        for (b = 0; b < nb; ++b) {
+            Py_ssize_t j = b * SHE_BLOCK, j1 = j + SHE_BLOCK;
+            double mb;
+            if (j1 > L) j1 = L;
+    #if SHE_SSE2
+            {
+                __m128d m0 = _mm_set1_pd(-INFINITY), m1 = m0;
+                for (; j + 4 <= j1; j += 4) {
+                    __m128d c0 = _mm_loadu_pd(C + j), c1 = _mm_loadu_pd(C + j + 2), r0, r1;
+                    c0 = _mm_add_pd(c0, _mm_sub_pd(_mm_mul_pd(_mm_loadu_pd(un + j), vyk),
+                                                   _mm_mul_pd(_mm_loadu_pd(uo + j), vyo)));
+                    c1 = _mm_add_pd(c1, _mm_sub_pd(_mm_mul_pd(_mm_loadu_pd(un + j + 2), vyk),
+                                                   _mm_mul_pd(_mm_loadu_pd(uo + j + 2), vyo)));
+                    _mm_storeu_pd(C + j, c0); _mm_storeu_pd(C + j + 2, c1);
+                    r0 = _mm_sub_pd(_mm_mul_pd(_mm_loadu_pd(A + j), c0),
+                                    _mm_mul_pd(_mm_loadu_pd(B + j), vsy));
+                    r1 = _mm_sub_pd(_mm_mul_pd(_mm_loadu_pd(A + j + 2), c1),
+                                    _mm_mul_pd(_mm_loadu_pd(B + j + 2), vsy));
+                    _mm_storeu_pd(raw + j, r0); _mm_storeu_pd(raw + j + 2, r1);
+                    /* MAXPD returns its second operand when the first is nan: nan never wins */
+                    m0 = _mm_max_pd(r0, m0); m1 = _mm_max_pd(r1, m1);
+                }
+                m0 = _mm_max_pd(m0, m1);
+                mb = _mm_cvtsd_f64(_mm_max_sd(m0, _mm_unpackhi_pd(m0, m0)));
+            }
+    #else
+            mb = -INFINITY;
+    #endif
+            for (; j < j1; ++j) {
+                double c = C[j] + (un[j] * yk - uo[j] * yo), r;
+                C[j] = c;
+                r = A[j] * c - B[j] * Sy;
+                raw[j] = r;
+                if (r > mb) mb = r;
+            }
+            bmax[b] = mb;
+            if (mb > best) { best = mb; bestblk = b; }
+        }
+        *best_out = best;
+        if (bestblk < 0) return -1;
+        {
+            Py_ssize_t j = bestblk * SHE_BLOCK;
+            while (!(raw[j] == best)) ++j;
+            return j;
+        }
+    }
+    """
+    int SHE_BLOCK
+    double SHE_NUM_FLAT
+    double she_dot(const double* a, const double* b, Py_ssize_t n) noexcept nogil
+    void she_sums(const double* a, Py_ssize_t n, double* s, double* ss) noexcept nogil
+    void she_update(double* C, const double* un, const double* uo, double yk, double yo,
+                    Py_ssize_t L) noexcept nogil
+    Py_ssize_t she_update_eval(double* C, const double* un, const double* uo, double yk,
+                               double yo, const double* A, const double* B, double Sy,
+                               double* raw, double* bmax, Py_ssize_t L,
+                               double* best) noexcept nogil
+
+
+cdef enum:
+    R_OK = 0
+    R_WARMING = 1
+    R_FLAT = 2
+    R_WEAK = 3
+    R_AMBIGUOUS = 4
+    R_NON_FINITE = 5
+
+
+cdef double* _alloc(Py_ssize_t n) except NULL:
+    cdef double* p = <double*> PyMem_Malloc(<size_t> (n if n > 0 else 1) * sizeof(double))
+    if p == NULL:
+        raise MemoryError()
+    return p
+
+
+cdef class DelayEstimator:
+    """Incremental delay estimator: lag (samples) of maximum Pearson correlation of ``y`` with ``u``.
+
+    Parameters (all lags and windows in samples)
+    ----------
+    window : int >= 2
+        ``W``, the correlation window.
+    max_lag, min_lag : int, ``0 <= min_lag <= max_lag``
+        The lag range searched.
+    decimation : int >= 1
+        Evaluate the correlation on every ``decimation``-th sample only (the sums are still updated
+        every sample); between evaluations every output is held.
+    min_variance : float >= 0
+        Population variance per sample (input units^2) below which a window is flat: reason
+        ``"flat"`` when the y-window (or every lag's u-window) is flat; a flat u-window gives ``r = nan``
+        for its lag.
+    min_peak : float in [-1, 1]
+        ``r_max`` below it: reason ``"weak"``.
+    ambiguity : float >= 0
+        A second local maximum with ``r >= r_max - ambiguity`` more than
+        ``ambiguity_min_separation`` lags from the peak: reason ``"ambiguous"``.
+    ambiguity_min_separation : int >= 0 (default 5)
+        Local maxima this close to the peak are ripple on the main lobe and ignored.
+    recompute_every : int >= 0
+        Recompute one lag's cross sum exactly every that many samples, cycling through the lags
+        (drift control; 0 disables it).
+
+    The estimate returned at sample ``k`` is based on ``y[k-W+1 .. k]``: it describes the delay
+    averaged over the last ``W`` samples, i.e. centred about ``(W - 1) / 2`` samples ago.
+    Not thread-safe: one instance per thread (``update_many`` releases the GIL).
+    """
+    cdef readonly Py_ssize_t window, min_lag, max_lag, decimation
+    cdef readonly Py_ssize_t ambiguity_min_separation, recompute_every
+    cdef readonly double min_variance, min_peak, ambiguity
+    cdef Py_ssize_t L, NU, NY, M, nblk
+    cdef double* ubuf
+    cdef double* ybuf
+    cdef double* ringA
+    cdef double* ringB
+    cdef double* ringS
+    cdef double* C
+    cdef double* raw
+    cdef double* bmax
+    cdef Py_ssize_t pu, py, pr
+    cdef long long k, last_bad_u, last_bad_y
+    cdef bint dirty
+    cdef double off_u, off_y, Su0, Suu0, Sy, Syy, var_thr
+    cdef Py_ssize_t ccount, jc, wcount
+    cdef double _lag, _rmax, _isdy
+    cdef int _reason
+    cdef Py_ssize_t _peak
+    cdef bint _corr_ok
+
+    def __cinit__(self, *args, **kwargs):
+        self.ubuf = self.ybuf = self.ringA = self.ringB = self.ringS = NULL
+        self.C = self.raw = self.bmax = NULL
+
+    def __init__(self, window, max_lag, min_lag=0, decimation=1, *, min_variance=1e-12,
+                 min_peak=0.5, ambiguity=0.02, ambiguity_min_separation=_DEFAULT_SEP,
+                 recompute_every=1):
+        p = _validate_params(window, max_lag, min_lag, decimation, min_variance, min_peak,
+                             ambiguity, ambiguity_min_separation, recompute_every)
+        if self.ubuf != NULL:
+            raise RuntimeError("DelayEstimator.__init__ called twice")
+        self.window = p["window"]
+        self.max_lag = p["max_lag"]
+        self.min_lag = p["min_lag"]
+        self.decimation = p["decimation"]
+        self.min_variance = p["min_variance"]
+        self.min_peak = p["min_peak"]
+        self.ambiguity = p["ambiguity"]
+        self.ambiguity_min_separation = p["ambiguity_min_separation"]
+        self.recompute_every = p["recompute_every"]
+        self.L = self.max_lag - self.min_lag + 1
+        self.NU = self.window + self.max_lag + 1
+        self.NY = self.window + 1
+        self.M = self.max_lag + 1
+        self.nblk = (self.L + SHE_BLOCK - 1) // SHE_BLOCK
+        self.var_thr = self.min_variance * <double> self.window * <double> self.window
+        self.ubuf = _alloc(2 * self.NU)
+        self.ybuf = _alloc(2 * self.NY)
+        self.ringA = _alloc(2 * self.M)
+        self.ringB = _alloc(2 * self.M)
+        self.ringS = _alloc(2 * self.M)
+        self.C = _alloc(self.L)
+        self.raw = _alloc(self.L)
+        self.bmax = _alloc(self.nblk)
+        self.reset()
+
+    def __dealloc__(self):
+        PyMem_Free(self.ubuf)
+        PyMem_Free(self.ybuf)
+        PyMem_Free(self.ringA)
+        PyMem_Free(self.ringB)
+        PyMem_Free(self.ringS)
+        PyMem_Free(self.C)
+        PyMem_Free(self.raw)
+        PyMem_Free(self.bmax)
+
+    def reset(self):
+        """Forget all samples; the next ``W + max_lag`` samples are warm-up again."""
+        if self.ubuf == NULL:
+            raise RuntimeError("DelayEstimator not initialised")
+        memset(self.ubuf, 0, 2 * self.NU * sizeof(double))
+        memset(self.ybuf, 0, 2 * self.NY * sizeof(double))
+        memset(self.ringA, 0, 2 * self.M * sizeof(double))
+        memset(self.ringB, 0, 2 * self.M * sizeof(double))
+        memset(self.ringS, 0, 2 * self.M * sizeof(double))
+        memset(self.C, 0, self.L * sizeof(double))
+        memset(self.raw, 0, self.L * sizeof(double))
+        memset(self.bmax, 0, self.nblk * sizeof(double))
+        self.pu = self.py = self.pr = 0
+        self.k = 0
+        self.last_bad_u = self.last_bad_y = -(1LL << 62)
+        self.dirty = True
+        self.off_u = self.off_y = 0.0
+        self.Su0 = self.Suu0 = self.Sy = self.Syy = 0.0
+        self.ccount = self.jc = self.wcount = 0
+        self._lag = NAN
+        self._rmax = NAN
+        self._isdy = NAN
+        self._reason = R_WARMING
+        self._peak = -1
+        self._corr_ok = False
+
+    # ------------------------------------------------------------------ per-sample kernel
+    cdef inline void _ring_set(self, Py_ssize_t depth, double s, double ss) noexcept nogil:
+        """Per-step coefficients of the lag-0 u-window with sums (s, ss), at ring depth ``depth``."""
+        cdef Py_ssize_t i = self.pr + depth
+        cdef double w = <double> self.window
+        cdef double du = w * ss - s * s
+        cdef double a, b, isd
+        if i >= self.M:
+            i -= self.M
+        if du < self.var_thr or not du > SHE_NUM_FLAT * w * ss:
+            a = NAN
+            b = NAN
+        else:
+            isd = 1.0 / sqrt(du)
+            a = w * isd
+            b = s * isd
+        self.ringA[i] = a
+        self.ringA[i + self.M] = a
+        self.ringB[i] = b
+        self.ringB[i + self.M] = b
+        self.ringS[i] = s
+        self.ringS[i + self.M] = s
+
+    cdef void _shift(self, double a, double b) noexcept nogil:
+        """Move the offsets by (a, b): shift buffers, re-express every sum. O(W + L)."""
+        cdef Py_ssize_t i, j
+        cdef double w = <double> self.window
+        cdef double* C = self.C
+        cdef const double* S = self.ringS + self.pr + self.min_lag
+        cdef double corr = a * self.Sy - w * a * b
+        if a == 0.0 and b == 0.0:
+            return
+        for j in range(self.L):
+            C[j] = C[j] - (b * S[j] + corr)
+        for i in range(2 * self.M):
+            self.ringS[i] -= w * a
+            self.ringB[i] -= a * self.ringA[i]
+        for i in range(2 * self.NU):
+            self.ubuf[i] -= a
+        for i in range(2 * self.NY):
+            self.ybuf[i] -= b
+        self.off_u += a
+        self.off_y += b
+        # exact window sums in the new basis
+        she_sums(self.ubuf + self.pu, self.window, &self.Su0, &self.Suu0)
+        she_sums(self.ybuf + self.py, self.window, &self.Sy, &self.Syy)
+        self._ring_set(0, self.Su0, self.Suu0)
+
+    cdef void _rebuild(self) noexcept nogil:
+        """Recompute every sum exactly from the buffers (end of warm-up, after non-finite input)."""
+        cdef Py_ssize_t W = self.window, d, j, i
+        cdef double s, ss, a, b
+        she_sums(self.ubuf + self.pu, W, &s, &ss)
+        a = s / <double> W
+        she_sums(self.ybuf + self.py, W, &s, &ss)
+        b = s / <double> W
+        for i in range(2 * self.NU):
+            self.ubuf[i] -= a
+        for i in range(2 * self.NY):
+            self.ybuf[i] -= b
+        self.off_u += a
+        self.off_y += b
+        for d in range(self.M):
+            she_sums(self.ubuf + self.pu + d, W, &s, &ss)
+            self._ring_set(d, s, ss)
+            if d == 0:
+                self.Su0 = s
+                self.Suu0 = ss
+        she_sums(self.ybuf + self.py, W, &self.Sy, &self.Syy)
+        for j in range(self.L):
+            self.C[j] = she_dot(self.ubuf + self.pu + self.min_lag + j, self.ybuf + self.py, W)
+        self.dirty = False
+        self.ccount = 0
+        self.jc = 0
+        self.wcount = 0
+
+    cdef void _maintain(self) noexcept nogil:
+        """Drift control after an incremental step."""
+        cdef Py_ssize_t W = self.window
+        cdef double w = <double> W
+        cdef double a = 0.0, b = 0.0, du, dy
+        if self.recompute_every > 0:
+            self.ccount += 1
+            if self.ccount >= self.recompute_every:
+                self.ccount = 0
+                self.C[self.jc] = she_dot(self.ubuf + self.pu + self.min_lag + self.jc,
+                                          self.ybuf + self.py, W)
+                self.jc += 1
+                if self.jc == self.L:
+                    self.jc = 0
+        self.wcount += 1
+        if self.wcount >= W:
+            self.wcount = 0
+            she_sums(self.ubuf + self.pu, W, &self.Su0, &self.Suu0)
+            she_sums(self.ybuf + self.py, W, &self.Sy, &self.Syy)
+            self._ring_set(0, self.Su0, self.Suu0)
+            # re-centre a channel whose window mean exceeds one standard deviation
+            du = w * self.Suu0 - self.Su0 * self.Su0
+            dy = w * self.Syy - self.Sy * self.Sy
+            if self.Su0 * self.Su0 > (du if du > self.var_thr else self.var_thr):
+                a = self.Su0 / w
+            if self.Sy * self.Sy > (dy if dy > self.var_thr else self.var_thr):
+                b = self.Sy / w
+            self._shift(a, b)
+
+    cdef void _finish(self, Py_ssize_t jb, double best) noexcept nogil:
+        """Gates, sub-sample refinement and outputs of an evaluation (raw[] filled)."""
+        cdef double w = <double> self.window
+        cdef double dy = w * self.Syy - self.Sy * self.Sy
+        cdef double isdy, rmax, rm, rp, den, delta
+        if dy < self.var_thr or not dy > SHE_NUM_FLAT * w * self.Syy:
+            self._set(R_FLAT, NAN, NAN, -1)
+            self._corr_ok = False
+            return
+        isdy = 1.0 / sqrt(dy)
+        self._isdy = isdy
+        self._corr_ok = True
+        if jb < 0:
+            self._set(R_FLAT, NAN, NAN, -1)
+            return
+        rmax = best * isdy
+        if rmax < self.min_peak:
+            self._set(R_WEAK, NAN, rmax, jb)
+            return
+        if self._ambiguous(jb, rmax, isdy):
+            self._set(R_AMBIGUOUS, NAN, rmax, jb)
+            return
+        delta = 0.0
+        if jb > 0 and jb < self.L - 1:
+            rm = self.raw[jb - 1] * isdy
+            rp = self.raw[jb + 1] * isdy
+            if not isnan(rm) and not isnan(rp):
+                den = rm - 2.0 * rmax + rp
+                if den < 0.0:
+                    delta = 0.5 * (rm - rp) / den
+                    if delta > 0.5:
+                        delta = 0.5
+                    elif delta < -0.5:
+                        delta = -0.5
+        self._set(R_OK, <double> (self.min_lag + jb) + delta, rmax, jb)
+
+    cdef inline void _set(self, int reason, double lag, double rmax, Py_ssize_t peak) noexcept nogil:
+        self._reason = reason
+        self._lag = lag
+        self._rmax = rmax
+        self._peak = peak
+
+    cdef bint _ambiguous(self, Py_ssize_t jb, double rmax, double isdy) noexcept nogil:
+        cdef double thr = rmax - self.ambiguity
+        cdef double rj, rn
+        cdef Py_ssize_t b, j, j1, sep = self.ambiguity_min_separation
+        cdef Py_ssize_t L = self.L
+        cdef const double* raw = self.raw
+        for b in range(self.nblk):
+            if not (self.bmax[b] * isdy >= thr):
+                continue
+            j1 = (b + 1) * SHE_BLOCK
+            if j1 > L:
+                j1 = L
+            for j in range(b * SHE_BLOCK, j1):
+                if j - jb <= sep and jb - j <= sep:
+                    continue
+                rj = raw[j] * isdy
+                if not (rj >= thr):
+                    continue
+                if j > 0:
+                    rn = raw[j - 1] * isdy
+                    if not isnan(rn) and not (rj > rn):
+                        continue
+                if j < L - 1:
+                    rn = raw[j + 1] * isdy
+                    if not isnan(rn) and not (rj >= rn):
+                        continue
+                return True
+        return False
+
+    cdef double _step(self, double u, double y) noexcept nogil:
+        cdef Py_ssize_t W = self.window
+        cdef bint good_u = isfinite(u)
+        cdef bint good_y = isfinite(y)
+        cdef bint ev
+        cdef double ub, yb, un, uo, yn, yo, du, a, b, isd, best
+        cdef Py_ssize_t jb, i
+        self.k += 1
+        # advance the three ring heads (newest sample at the head, older at higher indices)
+        self.pu = (self.pu - 1) if self.pu > 0 else (self.NU - 1)
+        self.py = (self.py - 1) if self.py > 0 else (self.NY - 1)
+        self.pr = (self.pr - 1) if self.pr > 0 else (self.M - 1)
+        ub = (u - self.off_u) if good_u else 0.0
+        yb = (y - self.off_y) if good_y else 0.0
+        self.ubuf[self.pu] = ub
+        self.ubuf[self.pu + self.NU] = ub
+        self.ybuf[self.py] = yb
+        self.ybuf[self.py + self.NY] = yb
+        if not good_u:
+            self.last_bad_u = self.k
+            self.dirty = True
+        if not good_y:
+            self.last_bad_y = self.k
+            self.dirty = True
+        ev = (self.k % self.decimation) == 0
+
+        if self.dirty:
+            if ev:
+                if self.k < W + self.max_lag:
+                    self._set(R_WARMING, NAN, NAN, -1)
+                    self._corr_ok = False
+                elif (self.k - self.last_bad_u < W + self.max_lag
+                      or self.k - self.last_bad_y < W):
+                    self._set(R_NON_FINITE, NAN, NAN, -1)
+                    self._corr_ok = False
+                else:
+                    self._rebuild()
+                    jb = she_update_eval(self.C, self.ubuf + self.pu + self.min_lag,
+                                         self.ubuf + self.pu + self.min_lag + W, 0.0, 0.0,
+                                         self.ringA + self.pr + self.min_lag,
+                                         self.ringB + self.pr + self.min_lag,
+                                         self.Sy, self.raw, self.bmax, self.L, &best)
+                    self._finish(jb, best)
+            return self._lag
+
+        # incremental window sums and this step's ring coefficients
+        un = ub
+        uo = self.ubuf[self.pu + W]
+        yn = yb
+        yo = self.ybuf[self.py + W]
+        self.Su0 += un - uo
+        self.Suu0 += un * un - uo * uo
+        self.Sy += yn - yo
+        self.Syy += yn * yn - yo * yo
+        self._ring_set(0, self.Su0, self.Suu0)
+        if ev:
+            jb = she_update_eval(self.C, self.ubuf + self.pu + self.min_lag,
+                                 self.ubuf + self.pu + self.min_lag + W, yn, yo,
+                                 self.ringA + self.pr + self.min_lag,
+                                 self.ringB + self.pr + self.min_lag,
+                                 self.Sy, self.raw, self.bmax, self.L, &best)
+            self._finish(jb, best)
+        else:
+            she_update(self.C, self.ubuf + self.pu + self.min_lag,
+                       self.ubuf + self.pu + self.min_lag + W, yn, yo, self.L)
+        self._maintain()
+        return self._lag
+
+    # ------------------------------------------------------------------ Python API
+    def update(self, double u, double y):
+        """Feed one sample pair; return the lag estimate [samples, sub-sample refined] or nan."""
+        return self._step(u, y)
+
+    def update_many(self, u, y):
+        """Feed arrays of samples; return the per-sample outputs of :meth:`update` (float64)."""
+        ua = np.ascontiguousarray(u, dtype=np.float64)
+        ya = np.ascontiguousarray(y, dtype=np.float64)
+        if ua.ndim != 1 or ya.ndim != 1 or ua.shape[0] != ya.shape[0]:
+            raise ValueError("u and y must be 1-D arrays of the same length")
+        out = np.empty(ua.shape[0], dtype=np.float64)
+        cdef const double[::1] uv = ua
+        cdef const double[::1] yv = ya
+        cdef double[::1] ov = out
+        cdef Py_ssize_t i, n = ua.shape[0]
+        with nogil:
+            for i in range(n):
+                ov[i] = self._step(uv[i], yv[i])
+        return out
+
+    @property
+    def lag(self):
+        """Last estimate [samples], nan unless ``reason == "ok"``."""
+        return self._lag
+
+    @property
+    def r_max(self):
+        """Peak Pearson r of the last evaluation; nan when undefined (warm-up, flat, non-finite)."""
+        return self._rmax
+
+    @property
+    def valid(self):
+        """True when the last evaluation passed every gate."""
+        return self._reason == R_OK
+
+    @property
+    def reason(self):
+        """``"ok"``, ``"warming_up"``, ``"flat"``, ``"weak"``, ``"ambiguous"`` or ``"non_finite"``."""
+        return _REASONS[self._reason]
+
+    @property
+    def peak_lag(self):
+        """Integer lag [samples] of the maximum of r in the last evaluation, -1 if undefined."""
+        return self.min_lag + self._peak if self._peak >= 0 else -1
+
+    @property
+    def samples_seen(self):
+        """Samples fed since construction or :meth:`reset`."""
+        return self.k
+
+    @property
+    def correlation(self):
+        """Copy of r(n), n = min_lag..max_lag, of the last evaluation (nan where undefined)."""
+        out = np.full(self.L, np.nan)
+        cdef double[::1] ov = out
+        cdef Py_ssize_t j
+        if self._corr_ok:
+            for j in range(self.L):
+                ov[j] = self.raw[j] * self._isdy
+        return out
+
+    def __repr__(self):
+        return (f"DelayEstimator(window={self.window}, max_lag={self.max_lag}, "
+                f"min_lag={self.min_lag}, decimation={self.decimation}, reason={self.reason!r}, "
+                f"lag={self._lag!r})")

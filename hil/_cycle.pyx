@@ -1,0 +1,397 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True, initializedcheck=False
+"""The in-process part of one control cycle (compiled): robot side, emulated network, master.
+
+:meth:`LoopCore.cycle` is the one place that defines the order of a cycle:
+
+1. robot side measures the sampled position (velocity, DOB, RFOB) and sends feedback
+   (x, v, f_ext_est, echo of the command it applied over the period that just ended) into the
+   backward delay line;
+2. master receives the newest delivered feedback, measures the round trip from the echo,
+   updates the delay estimator and the shaped delay, predicts, runs the PD, and sends u into
+   the forward delay line;
+3. robot side receives the newest delivered command and returns the force to apply over the
+   next period (u_d + f_dis, clamped).
+
+The session calls ``drive.sample()`` before and ``drive.command()`` after it. Every cycle writes
+one row of the record buffer (columns in :data:`COLUMNS`).
+"""
+from libc.math cimport sqrt, log, cos, fabs, NAN, isfinite, M_PI
+from libc.stdint cimport uint64_t, int64_t
+from estimator_cy._control cimport RobotSide, MasterSide, DelayShaper
+import numpy as np
+
+COLUMNS = ("t", "x_ref", "v_ref", "x", "v", "x_fb", "x_pred", "u", "u_f", "y_f", "d_cdob",
+           "rtt_true", "rtt_est", "est_r", "f_applied", "f_dis", "f_ext", "f_ext_est")
+EXTRA_COLUMNS = ("rtt_corr", "rtt_echo", "est_reason", "fresh", "lateness_s", "fwd_age")
+ALL_COLUMNS = COLUMNS + EXTRA_COLUMNS
+REASONS = ("ok", "warming_up", "flat", "weak", "ambiguous", "non_finite", "contact", "off")
+_REASON_CODE = {name: i for i, name in enumerate(REASONS)}
+
+DEF C_T = 0
+DEF C_XREF = 1
+DEF C_VREF = 2
+DEF C_X = 3
+DEF C_V = 4
+DEF C_XFB = 5
+DEF C_XPRED = 6
+DEF C_U = 7
+DEF C_UF = 8
+DEF C_YF = 9
+DEF C_D = 10
+DEF C_RTT = 11
+DEF C_RTTEST = 12
+DEF C_R = 13
+DEF C_FAPP = 14
+DEF C_FDIS = 15
+DEF C_FEXT = 16
+DEF C_FEXTEST = 17
+DEF C_RTTCORR = 18
+DEF C_RTTECHO = 19
+DEF C_REASON = 20
+DEF C_FRESH = 21
+DEF C_LATE = 22
+DEF C_FWDAGE = 23
+DEF NCOL = 24
+
+SOURCE_CORRELATION = 0
+SOURCE_ECHO = 1
+SOURCE_FUSED = 2
+
+STOP_NONE = 0
+STOP_POSITION = 1
+STOP_FOLLOWING = 2
+STOP_FORCE = 3
+STOP_CONFIDENCE = 4
+STOP_REASONS = {STOP_POSITION: "soft_position_limit", STOP_FOLLOWING: "following_error",
+                STOP_FORCE: "force_limit", STOP_CONFIDENCE: "low_estimator_confidence"}
+
+
+cdef inline uint64_t _splitmix64(uint64_t* s) noexcept nogil:
+    s[0] += <uint64_t>0x9E3779B97F4A7C15
+    cdef uint64_t z = s[0]
+    z = (z ^ (z >> 30)) * <uint64_t>0xBF58476D1CE4E5B9
+    z = (z ^ (z >> 27)) * <uint64_t>0x94D049BB133111EB
+    return z ^ (z >> 31)
+
+
+cdef inline double _uniform(uint64_t* s) noexcept nogil:
+    return ((_splitmix64(s) >> 11) + 0.5) * (1.0 / 9007199254740992.0)
+
+
+cdef class DelayLine:
+    """One direction of the emulated network: packets of ``width`` doubles.
+
+    push(t, delay, ...) sends a packet at time t [s] that arrives at t + delay (+ seeded
+    Gaussian jitter, clipped at zero), unless it is lost (seeded, probability ``loss``).
+    receive(t) delivers the newest packet that has arrived by t; older packets still in flight
+    are dropped then, so delivery never reorders. Without a new packet the receiver keeps the
+    last values.
+    """
+    cdef double[:, ::1] payload
+    cdef double[::1] arrival
+    cdef int64_t[::1] seq
+    cdef Py_ssize_t cap, head, size
+    cdef public Py_ssize_t width
+    cdef public double jitter, loss
+    cdef uint64_t rng
+    cdef public double[::1] out
+    cdef public int64_t out_seq
+    cdef public int64_t sent, lost, dropped, delivered, overflow
+
+    def __init__(self, Py_ssize_t capacity, Py_ssize_t width, double jitter_s=0.0,
+                 double loss_probability=0.0, unsigned long long seed=0):
+        self.cap = capacity
+        self.width = width
+        self.payload = np.zeros((capacity, width))
+        self.arrival = np.zeros(capacity)
+        self.seq = np.zeros(capacity, dtype=np.int64)
+        self.out = np.full(width, NAN)
+        self.jitter = jitter_s
+        self.loss = loss_probability
+        self.rng = seed * <uint64_t>0x2545F4914F6CDD1D + <uint64_t>0x1234567
+        self.head = 0
+        self.size = 0
+        self.out_seq = -1
+        self.sent = self.lost = self.dropped = self.delivered = self.overflow = 0
+
+    cdef void push(self, int64_t seq, double t, double delay, double* values) noexcept nogil:
+        cdef Py_ssize_t i, j
+        cdef double u1, u2
+        self.sent += 1
+        if self.loss > 0.0 and _uniform(&self.rng) < self.loss:
+            self.lost += 1
+            return
+        if self.jitter > 0.0:
+            u1 = _uniform(&self.rng)
+            u2 = _uniform(&self.rng)
+            delay += self.jitter * sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2)
+            if delay < 0.0:
+                delay = 0.0
+        if self.size == self.cap:
+            self.head = (self.head + 1) % self.cap
+            self.size -= 1
+            self.overflow += 1
+        i = (self.head + self.size) % self.cap
+        self.arrival[i] = t + delay
+        self.seq[i] = seq
+        for j in range(self.width):
+            self.payload[i, j] = values[j]
+        self.size += 1
+
+    cdef bint receive(self, double t) noexcept nogil:
+        cdef Py_ssize_t n, i, last = -1, j
+        cdef double tt = t + 1e-9
+        for n in range(self.size):
+            i = (self.head + n) % self.cap
+            if self.arrival[i] <= tt:
+                last = n
+        if last < 0:
+            return False
+        i = (self.head + last) % self.cap
+        for j in range(self.width):
+            self.out[j] = self.payload[i, j]
+        self.out_seq = self.seq[i]
+        self.dropped += last
+        self.delivered += 1
+        self.head = (self.head + last + 1) % self.cap
+        self.size -= last + 1
+        return True
+
+    def py_push(self, int seq, double t, double delay, values):
+        cdef double[::1] v = np.ascontiguousarray(values, dtype=float)
+        self.push(seq, t, delay, &v[0])
+
+    def py_receive(self, double t):
+        """Python entry: True when a new packet was delivered at time t [s]."""
+        return self.receive(t)
+
+    @property
+    def in_flight(self):
+        return self.size
+
+
+cdef class LoopCore:
+    """Robot side + network + master for one session; see the module docstring for the order."""
+    cdef public RobotSide robot
+    cdef public MasterSide master
+    cdef public DelayShaper shaper
+    cdef public DelayLine forward, backward
+    cdef public object estimator
+    cdef public double ts
+    cdef double[::1] x_ref, v_ref, fwd_delay, bwd_delay
+    cdef public double[:, ::1] rec
+    cdef public Py_ssize_t n, k
+    cdef public double force_limit, min_pos, max_pos, following_limit
+    cdef public int force_limit_cycles, saturated_cycles
+    cdef public int delay_source
+    cdef public bint adaptive, estimate, stopped
+    cdef public int stop_code
+    cdef public double contact_threshold
+    cdef public Py_ssize_t contact_hold, contact_left
+    cdef public double u_d, fixed_delay, last_echo_rtt
+    cdef public int64_t applied_seq, echo_seq
+    cdef public Py_ssize_t echo_age
+    cdef public int low_conf_policy
+    cdef public Py_ssize_t low_conf_cycles, low_conf_count
+    cdef public bint fallback_active
+    cdef double fb_x, fb_v, fb_fext
+    cdef public double x_init
+
+    def __init__(self, RobotSide robot, MasterSide master, DelayShaper shaper,
+                 DelayLine forward, DelayLine backward, estimator, double ts,
+                 double[::1] x_ref, double[::1] v_ref, double[::1] fwd_delay,
+                 double[::1] bwd_delay, double[:, ::1] rec, *, double force_limit,
+                 double min_pos, double max_pos, double following_limit=0.0,
+                 int force_limit_cycles=0, int delay_source=0, bint adaptive=False,
+                 double fixed_delay=0.0, double contact_threshold=1e300,
+                 Py_ssize_t contact_hold=0, int low_conf_policy=0, Py_ssize_t low_conf_cycles=0, double x_init=0.0):
+        if rec.shape[1] != NCOL:
+            raise ValueError(f"record buffer needs {NCOL} columns")
+        self.robot = robot
+        self.master = master
+        self.shaper = shaper
+        self.forward = forward
+        self.backward = backward
+        self.estimator = estimator
+        self.estimate = estimator is not None
+        self.ts = ts
+        self.x_ref = x_ref
+        self.v_ref = v_ref
+        self.fwd_delay = fwd_delay
+        self.bwd_delay = bwd_delay
+        self.rec = rec
+        self.n = x_ref.shape[0]
+        self.k = 0
+        self.force_limit = force_limit
+        self.min_pos = min_pos
+        self.max_pos = max_pos
+        self.following_limit = following_limit
+        self.force_limit_cycles = force_limit_cycles
+        self.saturated_cycles = 0
+        self.delay_source = delay_source
+        self.adaptive = adaptive
+        self.fixed_delay = fixed_delay
+        self.contact_threshold = contact_threshold
+        self.contact_hold = contact_hold
+        self.contact_left = 0
+        self.low_conf_policy = low_conf_policy
+        self.low_conf_cycles = low_conf_cycles
+        self.low_conf_count = 0
+        self.fallback_active = False
+        self.stopped = False
+        self.stop_code = 0
+        self.u_d = 0.0
+        self.applied_seq = -1
+        self.echo_seq = -1
+        self.echo_age = 0
+        self.last_echo_rtt = NAN
+        self.fb_x = NAN
+        self.fb_v = 0.0
+        self.fb_fext = 0.0
+        self.x_init = x_init
+
+    cpdef double cycle(self, double x, double f_ext_true, bint fresh, double lateness_s):
+        """Run one cycle at index ``self.k`` for sampled position x [m]; returns force [N]."""
+        cdef Py_ssize_t k = self.k
+        cdef double t = k * self.ts
+        cdef double fb[4]
+        cdef double cmd[2]
+        cdef double rtt_echo = NAN, rtt_corr = NAN, r = NAN, delay, f, x_fb, v_fb, lag
+        cdef double reason = 7.0
+        cdef bint accept, contact
+        cdef RobotSide robot = self.robot
+        cdef MasterSide master = self.master
+        cdef double[:, ::1] rec = self.rec
+        cdef Py_ssize_t row = k % rec.shape[0]
+        if k >= self.n:
+            raise IndexError("cycle beyond the configured duration")
+        # 1. robot side: measure, send feedback with the echo of the command applied last period
+        robot.measure(x)
+        fb[0] = x
+        fb[1] = robot.v
+        fb[2] = robot.f_ext_est
+        fb[3] = <double>self.applied_seq
+        self.backward.push(k, t, self.bwd_delay[k], fb)
+        # 2. master side
+        if self.backward.receive(t):
+            self.fb_x = self.backward.out[0]
+            self.fb_v = self.backward.out[1]
+            self.fb_fext = self.backward.out[2]
+            self.echo_seq = <int64_t>self.backward.out[3]
+            if self.echo_seq >= 0:
+                self.last_echo_rtt = (k - self.echo_seq - 1) * self.ts
+                self.echo_age = 0
+        else:
+            self.echo_age += 1
+        x_fb = self.fb_x if isfinite(self.fb_x) else self.x_init
+        v_fb = self.fb_v
+        if self.echo_seq >= 0:
+            rtt_echo = (k - self.echo_seq - 1) * self.ts
+        contact = fabs(self.fb_fext) > self.contact_threshold
+        if contact:
+            self.contact_left = self.contact_hold
+        elif self.contact_left > 0:
+            self.contact_left -= 1
+        if self.estimate:
+            lag = self.estimator.update(master.u_f, master.y_f)
+            r = self.estimator.r_max
+            rtt_corr = lag * self.ts
+            reason = _REASON_CODE.get(self.estimator.reason, 7)
+            if self.contact_left > 0:
+                reason = 6.0
+        accept = False
+        delay = rtt_corr
+        if self.delay_source == 0:
+            accept = isfinite(rtt_corr) and self.contact_left == 0
+        elif self.delay_source == 1:
+            delay = rtt_echo
+            accept = isfinite(delay)
+        else:
+            if isfinite(rtt_echo) and self.echo_age < 50:
+                delay = rtt_echo
+                accept = True
+            else:
+                accept = isfinite(rtt_corr) and self.contact_left == 0
+        if self.adaptive:
+            if accept:
+                self.low_conf_count = 0
+                if self.fallback_active and self.low_conf_policy == 1:
+                    self.fallback_active = False
+                    master.kind = 3
+            else:
+                self.low_conf_count += 1
+                if self.low_conf_cycles > 0 and self.low_conf_count == self.low_conf_cycles:
+                    if self.low_conf_policy == 1:
+                        self.fallback_active = True
+                        master.kind = 2
+                    elif self.low_conf_policy == 2 and not self.stopped:
+                        self.stopped = True
+                        self.stop_code = STOP_CONFIDENCE
+            delay = self.shaper.update(delay, accept)
+        else:
+            if self.estimate:
+                self.shaper.update(delay, accept)
+            delay = self.fixed_delay
+        master.step(x_fb, v_fb, self.x_ref[k], self.v_ref[k], delay)
+        cmd[0] = master.u
+        cmd[1] = <double>k
+        self.forward.push(k, t, self.fwd_delay[k], cmd)
+        # 3. robot side: newest command, force for the next period
+        if self.forward.receive(t):
+            self.u_d = self.forward.out[0]
+            self.applied_seq = self.forward.out_seq
+        f = robot.actuate(self.u_d, self.force_limit)
+        # safety
+        if not self.stopped:
+            if x < self.min_pos or x > self.max_pos or not isfinite(x):
+                self.stopped = True
+                self.stop_code = STOP_POSITION
+            elif self.following_limit > 0.0 and fabs(x_fb - self.x_ref[k]) > self.following_limit:
+                self.stopped = True
+                self.stop_code = STOP_FOLLOWING
+            elif self.force_limit_cycles > 0:
+                if fabs(robot.f_prev) >= self.force_limit:
+                    self.saturated_cycles += 1
+                    if self.saturated_cycles >= self.force_limit_cycles:
+                        self.stopped = True
+                        self.stop_code = STOP_FORCE
+                else:
+                    self.saturated_cycles = 0
+        if self.stopped:
+            f = 0.0
+            robot.f_prev = 0.0
+        # record
+        rec[row, C_T] = t
+        rec[row, C_XREF] = self.x_ref[k]
+        rec[row, C_VREF] = self.v_ref[k]
+        rec[row, C_X] = x
+        rec[row, C_V] = robot.v
+        rec[row, C_XFB] = x_fb
+        rec[row, C_XPRED] = master.x_pred
+        rec[row, C_U] = master.u
+        rec[row, C_UF] = master.u_f
+        rec[row, C_YF] = master.y_f
+        rec[row, C_D] = master.d_cdob
+        rec[row, C_RTT] = rtt_echo
+        rec[row, C_RTTEST] = delay if (self.adaptive or master.kind == 1) else (
+            self.shaper.value if self.estimate else NAN)
+        rec[row, C_R] = r
+        rec[row, C_FAPP] = f
+        rec[row, C_FDIS] = robot.f_dis
+        rec[row, C_FEXT] = f_ext_true
+        rec[row, C_FEXTEST] = robot.f_ext_est
+        rec[row, C_RTTCORR] = rtt_corr
+        rec[row, C_RTTECHO] = rtt_echo
+        rec[row, C_REASON] = reason
+        rec[row, C_FRESH] = 1.0 if fresh else 0.0
+        rec[row, C_LATE] = lateness_s
+        rec[row, C_FWDAGE] = (k - self.applied_seq) * self.ts if self.applied_seq >= 0 else NAN
+        self.k = k + 1
+        return f
+
+    def ncols(self):
+        return NCOL
+
+    def skip(self, Py_ssize_t cycles):
+        """Advance the cycle index over missed real-time cycles (rows stay NaN)."""
+        self.k = min(self.k + cycles, self.n)

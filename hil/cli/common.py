@@ -1,0 +1,38 @@
+"""Argument helpers shared by the ``hil`` verbs."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from hil.config import ConfigError, RunConfig, load_config
+from hil.scenarios import resolve
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_BAD_INPUT = 2
+EXIT_SAFETY = 3
+
+
+class BadInput(Exception):
+    """Raised by verbs for user errors: printed without a traceback, exit code 2."""
+
+
+def add_config_args(p: argparse.ArgumentParser, what: str = "SCENARIO|FILE") -> None:
+    p.add_argument("config", metavar=what, help="built-in scenario name or YAML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set controller.kp=400 (repeatable)")
+
+
+def load(args: argparse.Namespace, extra: list[str] | None = None) -> RunConfig:
+    try:
+        path = resolve(args.config)
+    except FileNotFoundError as exc:
+        raise BadInput(str(exc)) from None
+    try:
+        return load_config(path, list(args.overrides) + list(extra or []))
+    except ConfigError as exc:
+        raise BadInput(str(exc)) from None
+
+
+def eprint(*a: object) -> None:
+    print(*a, file=sys.stderr)

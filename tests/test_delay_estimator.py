@@ -1,0 +1,374 @@
+"""Tests of the compiled delay estimator against the naive numpy reference (the oracle).
+
+Signals: low-pass-filtered white noise (first-order, pole 0.95, scaled to unit variance) as u; y is
+u delayed by D(k) samples (linear interpolation at k - D(k)) plus a little white noise. All seeds
+are fixed.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from estimator_cy import DelayEstimator
+from estimator_cy.reference import (
+    ReferenceDelayEstimator,
+    fft_ncc_lag,
+    pearson_lags,
+)
+
+
+def lp_noise(n, seed, pole=0.95):
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal(n)
+    out = np.empty(n)
+    acc = 0.0
+    a = 1.0 - pole
+    # first-order low pass, written out so the test needs only numpy
+    for i in range(n):
+        acc += a * (x[i] - acc)
+        out[i] = acc
+    return out / out.std()
+
+
+def delayed(u, delay, noise=0.01, seed=1):
+    """y[k] = u(k - D(k)) (linear interpolation; 0 before the start) + white noise."""
+    n = u.shape[0]
+    k = np.arange(n, dtype=np.float64)
+    d = np.broadcast_to(np.asarray(delay, dtype=np.float64), (n,))
+    y = np.interp(k - d, k, u, left=0.0)
+    if noise:
+        y = y + noise * np.random.default_rng(seed).standard_normal(n)
+    return y
+
+
+def run_pair(est, ref, u, y):
+    """Feed both sample by sample; return per-step (reason, r_max, peak, lag) arrays for both."""
+    n = u.shape[0]
+    rec = {name: dict(reason=[], r_max=np.empty(n), peak=np.empty(n, dtype=int), lag=np.empty(n))
+           for name in ("est", "ref")}
+    for i in range(n):
+        for name, e in (("est", est), ("ref", ref)):
+            lag = e.update(u[i], y[i])
+            r = rec[name]
+            r["reason"].append(e.reason)
+            r["r_max"][i] = e.r_max
+            r["peak"][i] = e.peak_lag
+            r["lag"][i] = lag
+            assert (lag == e.lag) or (math.isnan(lag) and math.isnan(e.lag))
+    return rec["est"], rec["ref"]
+
+
+def compare(a, b):
+    assert a["reason"] == b["reason"]
+    reasons = np.array(a["reason"])
+    defined = np.isin(reasons, ["ok", "weak", "ambiguous"])
+    np.testing.assert_array_equal(a["peak"], b["peak"])
+    np.testing.assert_allclose(a["r_max"][defined], b["r_max"][defined], rtol=0, atol=1e-9)
+    assert np.isnan(a["r_max"][~defined]).all() and np.isnan(b["r_max"][~defined]).all()
+    ok = reasons == "ok"
+    np.testing.assert_allclose(a["lag"][ok], b["lag"][ok], rtol=0, atol=1e-7)
+    assert np.isnan(a["lag"][~ok]).all() and np.isnan(b["lag"][~ok]).all()
+    return reasons
+
+
+# (window, min_lag, max_lag, decimation, true delay)
+ORACLE_SETS = [
+    (64, 0, 40, 1, 17.3),
+    (100, 5, 60, 3, 33.0),
+    (50, 10, 30, 1, 10.0),   # the peak sits on the lower edge: no sub-sample refinement there
+    (37, 2, 70, 5, 55.6),
+]
+
+
+@pytest.mark.parametrize("window,min_lag,max_lag,decimation,delay", ORACLE_SETS)
+def test_matches_reference_every_step(window, min_lag, max_lag, decimation, delay):
+    n = 10_000
+    u = lp_noise(n, seed=window)
+    y = delayed(u, delay, noise=0.05, seed=window + 1)
+    kw = dict(window=window, min_lag=min_lag, max_lag=max_lag, decimation=decimation)
+    est, ref = DelayEstimator(**kw), ReferenceDelayEstimator(**kw)
+    a, b = run_pair(est, ref, u, y)
+    reasons = compare(a, b)
+    assert (reasons == "ok").mean() > 0.9
+    np.testing.assert_allclose(est.correlation, ref.correlation, rtol=0, atol=1e-9)
+
+
+def test_matches_reference_through_every_gate():
+    """Flat, non-finite, weak, ambiguous and DC segments: reasons and values agree every step."""
+    n = 14_000
+    rng = np.random.default_rng(7)
+    u = lp_noise(n, seed=3)
+    y = delayed(u, 20.0, noise=0.02, seed=4)
+    u[3000:4200] = 0.3                              # flat (both)
+    y[3000:4200] = 0.3
+    u[6500] = np.nan                                 # non-finite in u
+    y[7000] = np.inf                                 # non-finite in y
+    y[8000:9000] = rng.standard_normal(1000)         # uncorrelated: weak
+    t = np.arange(9000, 10600)
+    u[t] = np.sin(2 * np.pi * t / 23.0) + 0.01 * rng.standard_normal(t.size)  # ambiguous
+    y[t] = np.sin(2 * np.pi * (t - 20) / 23.0) + 0.01 * rng.standard_normal(t.size)
+    u[11000:] += 500.0                                # DC offset appearing mid-run
+    y[11000:] -= 250.0
+    kw = dict(window=80, min_lag=0, max_lag=50, decimation=2)
+    est, ref = DelayEstimator(**kw), ReferenceDelayEstimator(**kw)
+    a, b = run_pair(est, ref, u, y)
+    reasons = set(compare(a, b))
+    assert reasons == {"ok", "warming_up", "flat", "weak", "ambiguous", "non_finite"}
+    np.testing.assert_allclose(est.correlation, ref.correlation, rtol=0, atol=1e-9)
+
+
+def test_update_many_equals_update():
+    u = lp_noise(5000, seed=11)
+    y = delayed(u, 12.5, seed=12)
+    y[2500] = np.nan
+    e1, e2 = DelayEstimator(120, 30, 2, 3), DelayEstimator(120, 30, 2, 3)
+    out1 = e1.update_many(u, y)
+    out2 = np.array([e2.update(a, b) for a, b in zip(u, y)])
+    np.testing.assert_array_equal(out1, out2)
+    assert e1.reason == e2.reason and e1.r_max == e2.r_max
+
+
+def test_warm_up_and_decimation_hold():
+    w, lmax, dec = 50, 20, 4
+    u = lp_noise(2000, seed=5)
+    y = delayed(u, 7.0, seed=6)
+    e = DelayEstimator(w, lmax, decimation=dec)
+    reasons = []
+    out = np.empty(u.size)
+    for i in range(u.size):
+        out[i] = e.update(u[i], y[i])
+        reasons.append(e.reason)
+    assert e.samples_seen == u.size
+    first = next(i for i, r in enumerate(reasons) if r != "warming_up")
+    # the first evaluation at or after W + max_lag samples (k counted from 1, k % dec == 0)
+    k0 = -(-(w + lmax) // dec) * dec
+    assert first == k0 - 1
+    for k in range(k0 + 1, u.size + 1):          # held between evaluations
+        if k % dec:
+            assert out[k - 1] == out[k - 2] or (np.isnan(out[k - 1]) and np.isnan(out[k - 2]))
+    assert abs(out[-1] - 7.0) < 0.3
+
+
+def test_reset_equals_fresh():
+    u = lp_noise(3000, seed=8)
+    y = delayed(u, 9.0, seed=9)
+    e = DelayEstimator(100, 25)
+    e.update_many(u[::-1] * 1e3 + 7.0, y)
+    e.reset()
+    assert e.reason == "warming_up" and math.isnan(e.lag) and e.samples_seen == 0
+    np.testing.assert_array_equal(e.update_many(u, y), DelayEstimator(100, 25).update_many(u, y))
+
+
+# ----------------------------------------------------------------- recovery of known delays
+def _errors(est, u, y, truth, skip):
+    out = est.update_many(u, y)
+    ok = ~np.isnan(out)
+    ok[:skip] = False
+    return out, np.abs(out[ok] - truth[ok]), ok
+
+
+def test_constant_delay_recovered():
+    """Constant fractional delay 23.4 samples: every valid estimate within 0.2 samples (the
+    parabolic refinement is biased by about 0.07 samples towards the integer at 0.4)."""
+    n = 20_000
+    u = lp_noise(n, seed=21)
+    y = delayed(u, 23.4, noise=0.01, seed=22)
+    out, err, ok = _errors(DelayEstimator(300, 60), u, y, np.full(n, 23.4), 360)
+    assert ok.mean() > 0.95
+    assert err.max() < 0.2 and np.median(err) < 0.1
+
+
+def test_step_delay_recovered():
+    """Delay jumps 20 -> 45 samples at k = 10000: within 0.25 samples outside the transition."""
+    n, w = 20_000, 300
+    d = np.where(np.arange(n) < 10_000, 20.0, 45.0)
+    u = lp_noise(n, seed=23)
+    y = delayed(u, d, noise=0.01, seed=24)
+    est = DelayEstimator(w, 80)
+    out = est.update_many(u, y)
+    before = out[w + 80:10_000]
+    after = out[10_000 + w + 50:]      # window entirely after the jump (plus the delay)
+    assert np.isfinite(before).mean() > 0.95 and np.isfinite(after).mean() > 0.95
+    assert np.nanmax(np.abs(before - 20.0)) < 0.25
+    assert np.nanmax(np.abs(after - 45.0)) < 0.25
+
+
+def test_sine_delay_tracked():
+    """D(k) = 30 + 8 sin(2 pi k / 6000): the estimate tracks the delay averaged over the y-window
+    (y[k-W+1..k]) within 0.5 samples."""
+    n, w = 30_000, 200
+    k = np.arange(n)
+    d = 30.0 + 8.0 * np.sin(2 * np.pi * k / 6000.0)
+    u = lp_noise(n, seed=25)
+    y = delayed(u, d, noise=0.01, seed=26)
+    c = np.concatenate(([0.0], np.cumsum(d)))
+    truth = np.full(n, np.nan)
+    truth[w - 1:] = (c[w:] - c[:-w]) / w             # mean of D over the window ending at k
+    out, err, ok = _errors(DelayEstimator(w, 60, 10), u, y, truth, w + 60)
+    assert ok.mean() > 0.95
+    assert err.max() < 0.5 and np.median(err) < 0.15
+
+
+# ----------------------------------------------------------------- gates
+def test_flat_input_gives_flat():
+    e = DelayEstimator(50, 20)
+    out = e.update_many(np.zeros(500), np.zeros(500))
+    assert np.isnan(out).all() and e.reason == "flat" and math.isnan(e.r_max)
+    assert not e.valid and np.isnan(e.correlation).all()
+    e = DelayEstimator(50, 20)
+    e.update_many(np.full(500, 5.0), lp_noise(500, seed=1))    # u flat at every lag
+    assert e.reason == "flat" and np.isnan(e.correlation).all()
+    e = DelayEstimator(50, 20)
+    e.update_many(lp_noise(500, seed=1), np.full(500, -3.0))   # y flat
+    assert e.reason == "flat"
+
+
+def test_weak_and_ambiguous():
+    n = 3000
+    rng = np.random.default_rng(31)
+    e = DelayEstimator(300, 50)
+    e.update_many(rng.standard_normal(n), rng.standard_normal(n))
+    assert e.reason == "weak" and e.r_max < 0.5 and math.isnan(e.lag)
+    t = np.arange(n)
+    e = DelayEstimator(300, 50)
+    e.update_many(np.sin(2 * np.pi * t / 20.0), np.sin(2 * np.pi * (t - 7) / 20.0))
+    assert e.reason == "ambiguous" and e.r_max > 0.99 and math.isnan(e.lag)
+    assert e.peak_lag in (7, 27, 47)
+
+
+@pytest.mark.parametrize("bad,channel,decimation", [(np.nan, "u", 1), (np.inf, "y", 1),
+                                                     (-np.inf, "u", 2)])
+def test_non_finite_recovers_completely(bad, channel, decimation):
+    n, w, lmax, j = 8000, 150, 40, 3001
+    u = lp_noise(n, seed=41)
+    y = delayed(u, 14.2, seed=42)
+    (u if channel == "u" else y)[j:j + 5] = bad
+    e = DelayEstimator(w, lmax, decimation=decimation)
+    out = e.update_many(u[:j + 5], y[:j + 5])
+    assert e.reason == "non_finite" or (decimation > 1 and np.isnan(out[-decimation:]).any())
+    out = np.concatenate((out, e.update_many(u[j + 5:], y[j + 5:])))
+    # while the bad samples are inside the history the windows span: non-finite
+    span = w + lmax if channel == "u" else w
+    assert np.isnan(out[j + decimation:j + 5 + span - 1]).all()
+    # after the windows refill: identical to a fresh estimator fed only the clean tail
+    tail = slice(j + 5, n)
+    fresh = DelayEstimator(w, lmax, decimation=decimation)
+    ref_out = fresh.update_many(u[tail], y[tail])
+    start = j + 5 + w + lmax
+    np.testing.assert_allclose(out[start:], ref_out[w + lmax:], rtol=0, atol=1e-9)
+    assert np.isfinite(out[start:]).mean() > 0.95
+    assert abs(e.r_max - fresh.r_max) < 1e-9 and e.reason == fresh.reason
+    np.testing.assert_allclose(e.correlation, fresh.correlation, rtol=0, atol=1e-9)
+
+
+def test_large_dc_offset():
+    n = 12_000
+    u = lp_noise(n, seed=51)
+    y = delayed(u, 18.6, seed=52)
+    e0, e1 = DelayEstimator(200, 40), DelayEstimator(200, 40)
+    out0, out1 = [], []
+    r0, r1 = np.empty(n), np.empty(n)
+    for i in range(n):
+        out0.append(e0.update(u[i], y[i]))
+        out1.append(e1.update(u[i] + 1e6, y[i] - 3e5))
+        r0[i], r1[i] = e0.r_max, e1.r_max
+    out0, out1 = np.array(out0), np.array(out1)
+    valid = ~np.isnan(out0)
+    assert valid.mean() > 0.95
+    np.testing.assert_array_equal(valid, ~np.isnan(out1))
+    np.testing.assert_allclose(out1[valid], out0[valid], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(r1[valid], r0[valid], rtol=0, atol=1e-8)
+    assert np.abs(out1[valid] - 18.6).max() < 0.2
+
+
+def test_dc_offset_appearing_mid_run_is_removed():
+    """A 1e6 offset switched on after the start: once it fills the windows, precision is back."""
+    n, w, lmax = 12_000, 200, 40
+    u = lp_noise(n, seed=53)
+    y = delayed(u, 11.0, seed=54)
+    du, dy = u.copy(), y.copy()
+    du[4000:] += 1e6
+    dy[4000 + 11:] += 1e6
+    a = DelayEstimator(w, lmax).update_many(u, y)
+    e = DelayEstimator(w, lmax)
+    b = e.update_many(du, dy)
+    settle = 4000 + 11 + w + lmax + w      # windows past the offset step, then one re-centring
+    np.testing.assert_allclose(b[settle:], a[settle:], rtol=0, atol=1e-5)
+    ref = ReferenceDelayEstimator(w, lmax)
+    ref.update_many(du[-(w + lmax):], dy[-(w + lmax):])
+    assert abs(e.r_max - ref.r_max) < 1e-9
+
+
+@pytest.mark.parametrize("dc", [0.0, 1e4])
+def test_no_drift_after_a_million_samples(dc):
+    """10^6 samples: the incremental r equals an exact recomputation to 1e-9 (also while a large,
+    slowly wandering DC level forces repeated re-centring)."""
+    n, w, lmin, lmax = 1_000_000, 100, 5, 60
+    rng = np.random.default_rng(61)
+    x = rng.standard_normal(n)
+    # cheap smooth signal: moving sum of white noise (no Python loop over 1e6 samples)
+    c = np.concatenate(([0.0], np.cumsum(x)))
+    u = (c[16:] - c[:-16])[:n - 15] / 4.0
+    m = u.size
+    k = np.arange(m)
+    u = u + dc * np.sin(2 * np.pi * k / 1e7)        # up to ~6e3, 0.6 per window
+    y = np.empty(m)
+    y[:23] = 0.0
+    y[23:] = u[:-23]
+    y += 0.05 * rng.standard_normal(m) + 0.5 * dc
+    e = DelayEstimator(w, lmax, lmin)
+    out = e.update_many(u, y)
+    assert np.isfinite(out[-1000:]).all()
+    r_exact = pearson_lags(u[-(w + lmax):], y[-w:], lmin, lmax)
+    np.testing.assert_allclose(e.correlation, r_exact, rtol=0, atol=1e-9)
+    assert abs(e.r_max - np.nanmax(r_exact)) < 1e-9
+    assert e.peak_lag == 23
+
+
+def test_fft_baseline_agrees_with_reference():
+    u = lp_noise(800, seed=71)
+    y = delayed(u, 31.3, seed=72)
+    lag, r_max, r = fft_ncc_lag(u, y[-300:], 3, 120)
+    r_ref = pearson_lags(u, y[-300:], 3, 120)
+    np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-9)
+    ref = ReferenceDelayEstimator(300, 120, 3)
+    ref.update_many(u[-420:], y[-420:])
+    assert abs(lag - ref.lag) < 1e-6 and abs(r_max - ref.r_max) < 1e-9
+
+
+# ----------------------------------------------------------------- API
+@pytest.mark.parametrize("kwargs,name", [
+    (dict(window=1, max_lag=10), "window"),
+    (dict(window=10.5, max_lag=10), "window"),
+    (dict(window=True, max_lag=10), "window"),
+    (dict(window=10, max_lag=-1), "max_lag"),
+    (dict(window=10, max_lag=5, min_lag=6), "max_lag"),
+    (dict(window=10, max_lag=5, min_lag=-1), "min_lag"),
+    (dict(window=10, max_lag=5, decimation=0), "decimation"),
+    (dict(window=10, max_lag=5, min_variance=-1.0), "min_variance"),
+    (dict(window=10, max_lag=5, min_variance=float("nan")), "min_variance"),
+    (dict(window=10, max_lag=5, min_peak=1.5), "min_peak"),
+    (dict(window=10, max_lag=5, ambiguity=-0.1), "ambiguity"),
+    (dict(window=10, max_lag=5, ambiguity_min_separation=-1), "ambiguity_min_separation"),
+    (dict(window=10, max_lag=5, recompute_every=-2), "recompute_every"),
+])
+@pytest.mark.parametrize("cls", [DelayEstimator, ReferenceDelayEstimator])
+def test_argument_validation(cls, kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        cls(**kwargs)
+
+
+def test_attributes_and_shapes():
+    e = DelayEstimator(40, 25, 5, 2)
+    assert (e.window, e.min_lag, e.max_lag, e.decimation) == (40, 5, 25, 2)
+    assert e.reason == "warming_up" and not e.valid and math.isnan(e.r_max)
+    assert e.correlation.shape == (21,) and e.correlation.dtype == np.float64
+    with pytest.raises(AttributeError):
+        e.window = 3
+    with pytest.raises(AttributeError):
+        e.lag = 1.0
+    with pytest.raises(ValueError):
+        e.update_many(np.zeros(3), np.zeros(4))
+    out = e.update_many([0.0, 1.0], np.array([1, 2], dtype=np.int32))
+    assert out.dtype == np.float64 and out.shape == (2,)
+    assert isinstance(e.update(0.5, 0.5), float)

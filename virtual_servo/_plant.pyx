@@ -1,0 +1,169 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True
+"""Linear servo motor plant: the physics behind the virtual servo (compiled kernel).
+
+State and parameters are SI: metres, seconds, kilograms, newtons. One call to :meth:`step` advances
+one control period ``ts`` in ``substeps`` sub-steps, holding the commanded force over the period.
+Within a sub-step the linear part (mass and viscous friction under a constant force) is integrated
+exactly; the nonlinear forces (magnet bias ripple, Coulomb friction, contact) are held at their
+value at the start of the sub-step.
+"""
+from libc.math cimport sin, exp, fabs, floor, sqrt, log, cos, M_PI, isfinite
+from libc.stdint cimport uint64_t, int64_t
+
+
+cdef inline uint64_t _splitmix64(uint64_t* s) nogil:
+    s[0] += <uint64_t>0x9E3779B97F4A7C15
+    cdef uint64_t z = s[0]
+    z = (z ^ (z >> 30)) * <uint64_t>0xBF58476D1CE4E5B9
+    z = (z ^ (z >> 27)) * <uint64_t>0x94D049BB133111EB
+    return z ^ (z >> 31)
+
+
+cdef inline double _uniform(uint64_t* s) nogil:
+    return ((_splitmix64(s) >> 11) + 0.5) * (1.0 / 9007199254740992.0)
+
+
+cdef inline double _gauss(uint64_t* s) nogil:
+    cdef double u1 = _uniform(s)
+    cdef double u2 = _uniform(s)
+    return sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2)
+
+
+cdef class Plant:
+    """Linear motor with friction, magnet bias force, force limit, contact object and encoder.
+
+    Forces act along +x. The contact object is a one-sided spring-damper whose surface is at
+    ``contact_position_m``; ``contact_side`` +1 means it resists motion beyond the surface in +x,
+    -1 in -x. It only pushes, never pulls.
+    """
+    cdef public double ts, mass, viscous, coulomb, coulomb_velocity
+    cdef public double bias_force, ripple_force, ripple_period, ripple_phase
+    cdef public double force_limit, encoder_resolution, force_noise_std
+    cdef public bint contact_enabled
+    cdef public double contact_position, contact_stiffness, contact_damping
+    cdef public int contact_side, substeps
+    cdef public double x, v, t
+    cdef public double applied_force, contact_force, bias_now, friction_now
+    cdef public bint saturated
+    cdef uint64_t _rng
+    cdef uint64_t _seed
+    cdef double _x0, _v0
+
+    def __init__(self, double ts, double mass, *, double viscous=0.0, double coulomb=0.0,
+                 double coulomb_velocity=1e-4, double bias_force=0.0, double ripple_force=0.0,
+                 double ripple_period=0.01, double ripple_phase=0.0, double force_limit=1e9,
+                 double encoder_resolution=0.0, double force_noise_std=0.0, int substeps=1,
+                 bint contact_enabled=False, double contact_position=0.0,
+                 double contact_stiffness=0.0, double contact_damping=0.0, int contact_side=1,
+                 double x0=0.0, double v0=0.0, unsigned long long seed=0):
+        if not (ts > 0.0):
+            raise ValueError(f"ts must be > 0 s, got {ts}")
+        if not (mass > 0.0):
+            raise ValueError(f"mass must be > 0 kg, got {mass}")
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        if contact_side not in (-1, 1):
+            raise ValueError(f"contact_side must be +1 or -1, got {contact_side}")
+        if ripple_period <= 0.0:
+            raise ValueError(f"ripple_period must be > 0 m, got {ripple_period}")
+        self.ts = ts
+        self.mass = mass
+        self.viscous = viscous
+        self.coulomb = coulomb
+        self.coulomb_velocity = coulomb_velocity
+        self.bias_force = bias_force
+        self.ripple_force = ripple_force
+        self.ripple_period = ripple_period
+        self.ripple_phase = ripple_phase
+        self.force_limit = force_limit
+        self.encoder_resolution = encoder_resolution
+        self.force_noise_std = force_noise_std
+        self.substeps = substeps
+        self.contact_enabled = contact_enabled
+        self.contact_position = contact_position
+        self.contact_stiffness = contact_stiffness
+        self.contact_damping = contact_damping
+        self.contact_side = contact_side
+        self._x0 = x0
+        self._v0 = v0
+        self._seed = seed
+        self.reset()
+
+    def reset(self):
+        """Back to the initial position and velocity, time 0, noise generator re-seeded."""
+        self.x = self._x0
+        self.v = self._v0
+        self.t = 0.0
+        self.applied_force = 0.0
+        self.contact_force = 0.0
+        self.saturated = False
+        self._rng = self._seed * <uint64_t>0x2545F4914F6CDD1D + <uint64_t>1
+        self.bias_now = self._bias(self.x)
+        self.friction_now = 0.0
+
+    cdef inline double _bias(self, double x) nogil:
+        return self.bias_force + self.ripple_force * sin(2.0 * M_PI * x / self.ripple_period + self.ripple_phase)
+
+    cdef inline double _contact(self, double x, double v) nogil:
+        cdef double pen, f
+        if not self.contact_enabled:
+            return 0.0
+        pen = (x - self.contact_position) * self.contact_side
+        if pen <= 0.0:
+            return 0.0
+        f = self.contact_stiffness * pen + self.contact_damping * v * self.contact_side
+        if f < 0.0:
+            f = 0.0
+        return -self.contact_side * f
+
+    cpdef void step(self, double force_cmd):
+        """Advance one period ``ts`` with the commanded motor force ``force_cmd`` [N]."""
+        cdef double f = force_cmd
+        cdef double h = self.ts / self.substeps
+        cdef double m = self.mass, b = self.viscous
+        cdef double noise = 0.0, fc, fb, ff, ftot, e, vinf
+        cdef int i
+        if not isfinite(f):
+            f = 0.0
+        self.saturated = fabs(f) > self.force_limit
+        if f > self.force_limit:
+            f = self.force_limit
+        elif f < -self.force_limit:
+            f = -self.force_limit
+        self.applied_force = f
+        if self.force_noise_std > 0.0:
+            noise = self.force_noise_std * _gauss(&self._rng)
+        for i in range(self.substeps):
+            fb = self._bias(self.x)
+            fc = self._contact(self.x, self.v)
+            ff = 0.0
+            if self.coulomb != 0.0:
+                ff = -self.coulomb * self.v / (fabs(self.v) + self.coulomb_velocity)
+            ftot = f + fb + fc + ff + noise
+            if b > 0.0:
+                e = exp(-b * h / m)
+                vinf = ftot / b
+                self.x += vinf * h + (self.v - vinf) * (m / b) * (1.0 - e)
+                self.v = vinf + (self.v - vinf) * e
+            else:
+                self.x += self.v * h + 0.5 * ftot / m * h * h
+                self.v += ftot / m * h
+        self.t += self.ts
+        self.bias_now = self._bias(self.x)
+        self.contact_force = self._contact(self.x, self.v)
+        self.friction_now = -b * self.v
+        if self.coulomb != 0.0:
+            self.friction_now -= self.coulomb * self.v / (fabs(self.v) + self.coulomb_velocity)
+
+    @property
+    def encoder_counts(self):
+        """Encoder reading [counts] (position rounded to the resolution); 0 if no resolution set."""
+        if self.encoder_resolution <= 0.0:
+            return 0
+        return <int64_t>floor(self.x / self.encoder_resolution + 0.5)
+
+    cpdef double measured_position(self):
+        """Encoder position [m]: the true position quantised to ``encoder_resolution``."""
+        if self.encoder_resolution <= 0.0:
+            return self.x
+        return floor(self.x / self.encoder_resolution + 0.5) * self.encoder_resolution

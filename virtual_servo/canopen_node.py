@@ -1,0 +1,650 @@
+"""The virtual servo as a CiA 402 node on any python-can bus (cyclic synchronous torque, mode 10).
+
+One :class:`can.Notifier` thread reads the bus and hands every frame to one callback: SYNC,
+RPDOs and NMT are decoded there directly with precompiled ``struct.Struct`` (the cyclic path
+never touches the object dictionary machinery); SDO requests (0x600+id) are passed to a
+:class:`canopen.LocalNode` over ``virtual_servo.eds``, whose read/write callbacks expose the live
+drive state. A second thread produces the heartbeat (0x1017) and runs the SYNC watchdog.
+
+Cycle (transmission type 1): the master sends RPDO1 (controlword, target torque) before each
+SYNC. On SYNC the node
+
+1. advances the plant exactly one period with the latched target torque if the drive is in
+   OPERATION ENABLED, mode 10 and NMT OPERATIONAL, except on the first SYNC after entering
+   OPERATION ENABLED, which only samples (the contract of :mod:`drivers.base`);
+   in every other state the plant still advances one period, with zero motor force (the motor
+   is a physical thing: it keeps moving, or the magnet bias pulls it, with the power stage off);
+   time passes only with SYNC, so a session is deterministic whatever the SYNC rate;
+2. samples and, in NMT OPERATIONAL, sends its TPDOs (TPDOn every ``transmission type``-th SYNC).
+
+Controlwords (RPDO or SDO) act at once on the state machine; target torque and torque offset
+are latched and applied at the next SYNC. Force = clamp(target + offset, +-0x6072) per mille of
+the rated force (0x6076, mN).
+
+Faults (-> FAULT, zero force, EMCY 0x080+id, 0x603F/0x1001 set): SYNC lost for more than
+``sync_lost_periods`` (0x2003) periods of 0x1006 (at least ``sync_lost_min_s``) while OPERATION
+ENABLED (0x8700); the motor force at its limit for longer than 0x2002 ms (0x2310); NMT leaving
+OPERATIONAL while OPERATION ENABLED (0x8100); :meth:`VirtualServoNode.inject_fault`. A fault
+reset (controlword bit 7 rising edge) sends the EMCY "error reset" (code 0).
+
+PDO mapping is dynamic and follows CiA 301: to remap, invalidate the PDO (COB-ID bit 31), write
+sub 0 = 0, write the entries, write sub 0 = n, validate the COB-ID again. 0x1006 must equal the
+plant's period (or 0): another value is refused, as the plant's step is fixed.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import canopen
+from canopen.sdo import SdoAbortedError
+
+from drivers import pdo_layout as L
+from drivers.cia402 import Cia402StateMachine, Mode, State
+
+log = logging.getLogger("virtual_servo.canopen")
+
+EDS_PATH = Path(__file__).with_name("virtual_servo.eds")
+
+# SDO abort codes
+ABORT_VALUE_RANGE = 0x06090030
+ABORT_NOT_MAPPABLE = 0x06040041
+ABORT_PDO_LENGTH = 0x06040042
+ABORT_DEVICE_STATE = 0x08000022
+ABORT_PARAM_INCOMPATIBLE = 0x06040043
+
+EC_COMMUNICATION = 0x8100
+
+_I16 = (-0x8000, 0x7FFF)
+_I32 = (-0x80000000, 0x7FFFFFFF)
+
+
+def _clamp_int(x: float, lo_hi: tuple[int, int]) -> int:
+    if not math.isfinite(x):
+        return 0
+    v = int(round(x))
+    lo, hi = lo_hi
+    return lo if v < lo else (hi if v > hi else v)
+
+
+class _Pdo:
+    """Mirror of one PDO's communication and mapping parameters, and its compiled form."""
+
+    __slots__ = ("number", "cob_raw", "trans_type", "count", "entries", "struct", "objects",
+                 "countdown")
+
+    def __init__(self, number: int, cob_raw: int, trans_type: int, count: int, entries: list[int]):
+        self.number = number
+        self.cob_raw = cob_raw
+        self.trans_type = trans_type
+        self.count = count
+        self.entries = entries
+        self.struct = None
+        self.objects: tuple = ()
+        self.countdown = trans_type
+        self.compile()
+
+    @property
+    def valid(self) -> bool:
+        return not self.cob_raw & L.COB_ID_INVALID
+
+    @property
+    def cob_id(self) -> int:
+        return self.cob_raw & 0x7FF
+
+    def compile(self) -> None:
+        self.struct, self.objects = L.compile_map(self.entries[:self.count])
+
+
+class VirtualServoNode:
+    """A CiA 402 CST drive around a :class:`virtual_servo.Plant`, on a python-can bus.
+
+    bus: an open python-can bus (the caller owns it; :meth:`close` does not shut it down);
+    node_id: 1..127; plant: the plant, advanced one ``sample_time_s`` [s] per SYNC;
+    rated_force_N: 0x6076, the per-mille base [N]; counts_per_m: encoder scaling [counts/m];
+    heartbeat_period_s: initial 0x1017 [s] (0 = off); sync_lost_periods: initial 0x2003;
+    sync_lost_min_s: floor of the SYNC watchdog time [s] (the host can pause 100+ ms);
+    overload_time_s: initial 0x2002 [s] (0 = off).
+
+    The node boots at once (boot-up frame, then PRE-OPERATIONAL) and runs until :meth:`close`.
+    """
+
+    def __init__(self, bus: can.BusABC, node_id: int, plant, sample_time_s: float,
+                 rated_force_N: float, counts_per_m: float, *, heartbeat_period_s: float = 0.1,
+                 sync_lost_periods: int = 100, sync_lost_min_s: float = 0.2,
+                 overload_time_s: float = 0.0, eds: str | Path | None = None) -> None:
+        if not 1 <= node_id <= 127:
+            raise ValueError(f"node_id must be 1..127, got {node_id}")
+        if not sample_time_s > 0 or not rated_force_N > 0 or not counts_per_m > 0:
+            raise ValueError("sample_time_s, rated_force_N and counts_per_m must be > 0")
+        self.bus = bus
+        self.node_id = node_id
+        self.plant = plant
+        self.sample_time_s = float(sample_time_s)
+        self.rated_force_N = float(rated_force_N)
+        self.counts_per_m = float(counts_per_m)
+        self.sync_lost_min_s = float(sync_lost_min_s)
+        self._lock = threading.RLock()
+        self._closed = False
+
+        self._od_node = canopen.LocalNode(node_id, str(eds or EDS_PATH))
+        od = self._od_node.object_dictionary
+        # The NMT slave of LocalNode would start its own heartbeat on a 0x1017 write: this node
+        # runs NMT and heartbeat itself, so drop that callback.
+        try:
+            self._od_node._write_callbacks.remove(self._od_node.nmt.on_write)
+        except (AttributeError, ValueError):  # pragma: no cover - other canopen versions
+            pass
+        self._od_node.add_read_callback(self._on_sdo_read)
+        self._od_node.add_write_callback(self._on_sdo_write)
+        self._network = canopen.Network(bus)  # no notifier: frames come from our listener
+        self._network.add_node(self._od_node)
+
+        # drive state
+        self._sm = Cia402StateMachine()
+        self._sm.initialised()
+        self._mode = int(od[0x6060].default or 0)
+        self._target = 0
+        self._offset = 0
+        self._max_torque = int(od[0x6072].default)
+        self._cycle_us = int(round(self.sample_time_s * 1e6))
+        self._hb_ms = int(round(heartbeat_period_s * 1000))
+        self._sync_lost_periods = int(sync_lost_periods)
+        self._overload_ms = int(round(overload_time_s * 1000))
+        self._first = True
+        self._sat_time = 0.0
+        self._last_sync = time.monotonic()
+        self._oe_since = self._last_sync
+        self._nmt = L.HB_BOOTUP
+        self._heartbeat_on = True
+        self._rpdo = [self._pdo_from_od(od, 0x1400 + i, 0x1600 + i, i + 1)
+                      for i in range(4) if 0x1400 + i in od]
+        self._tpdo = [self._pdo_from_od(od, 0x1800 + i, 0x1A00 + i, i + 1)
+                      for i in range(4) if 0x1800 + i in od]
+        self._rpdo_setters = {
+            (0x6040, 0): self._apply_controlword,
+            (0x6071, 0): self._set_target,
+            (0x60B2, 0): self._set_offset,
+            (0x6060, 0): self._set_mode,
+            (0x6072, 0): self._set_max_torque,
+        }
+        self._rebuild_rpdo()
+        self._cob_sync = L.COB_SYNC
+        self._cob_nmt = L.COB_NMT
+        self._cob_sdo = L.COB_SDO_RX + node_id
+        self._cob_hb = L.COB_HEARTBEAT + node_id
+        self._cob_emcy = L.COB_EMCY + node_id
+        #: counters: syncs, steps, rpdo, tpdo, sdo, errors, emcy, rpdo_length_errors
+        self.stats = dict.fromkeys(("syncs", "steps", "rpdo", "tpdo", "sdo", "emcy", "errors",
+                                    "rpdo_length_errors", "send_errors"), 0)
+
+        # boot: boot-up frame, then PRE-OPERATIONAL with heartbeat
+        self._send(self._cob_hb, L.heartbeat_payload(L.HB_BOOTUP))
+        self._nmt = L.HB_PRE_OPERATIONAL
+        self._stop = threading.Event()
+        self._timer = threading.Thread(target=self._timer_loop, name=f"servo{node_id}-heartbeat",
+                                       daemon=True)
+        self._timer.start()
+        self._notifier = can.Notifier(bus, [self._on_frame], timeout=0.05)
+        log.info("virtual servo node %d up (%s)", node_id, bus.channel_info)
+
+    # -- public ---------------------------------------------------------------------------
+    @property
+    def state(self) -> State:
+        """CiA 402 power state."""
+        return self._sm.state
+
+    @property
+    def statusword(self) -> int:
+        return self._sm.statusword
+
+    @property
+    def error_code(self) -> int:
+        return self._sm.error_code
+
+    @property
+    def nmt_state(self) -> int:
+        """NMT state as the heartbeat reports it (0x05 OPERATIONAL, 0x7F PRE-OPERATIONAL, ...)."""
+        return self._nmt
+
+    @property
+    def mode(self) -> int:
+        return self._mode
+
+    @property
+    def heartbeat_enabled(self) -> bool:
+        return self._heartbeat_on
+
+    @heartbeat_enabled.setter
+    def heartbeat_enabled(self, on: bool) -> None:
+        """Pause (False) or resume the heartbeat producer, e.g. to test a heartbeat consumer."""
+        self._heartbeat_on = bool(on)
+
+    def inject_fault(self, code: int = L.EC_FORCED) -> None:
+        """Force the drive into FAULT with EMCY error code ``code``."""
+        with self._lock:
+            self._fault(code)
+
+    def close(self) -> None:
+        """Stop the heartbeat/watchdog thread and the bus reader; the bus stays open."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._notifier.stop(1.0)
+        self._timer.join(1.0)
+        self._network.nodes.pop(self.node_id, None)
+        self._od_node.remove_network()
+        log.info("virtual servo node %d closed", self.node_id)
+
+    def __enter__(self) -> "VirtualServoNode":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- frames -----------------------------------------------------------------------------
+    def _send(self, cob_id: int, data: bytes) -> None:
+        msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+        try:
+            with self._network.send_lock:
+                self.bus.send(msg)
+        except can.CanError as exc:
+            self.stats["send_errors"] += 1
+            log.warning("node %d: send 0x%03X failed: %s", self.node_id, cob_id, exc)
+
+    def _on_frame(self, msg: can.Message) -> None:
+        """The one bus callback (notifier thread)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        cid = msg.arbitration_id
+        try:
+            with self._lock:
+                if cid == self._cob_sync:
+                    self._on_sync()
+                elif cid in self._rpdo_by_cob:
+                    if self._nmt == L.HB_OPERATIONAL:
+                        self._on_rpdo(self._rpdo_by_cob[cid], msg.data)
+                elif cid == self._cob_sdo:
+                    if self._nmt != L.HB_STOPPED:
+                        self.stats["sdo"] += 1
+                        self._network.notify(cid, msg.data, msg.timestamp)
+                elif cid == self._cob_nmt:
+                    self._on_nmt(msg.data)
+        except Exception:  # never let a bug kill the reader thread silently
+            self.stats["errors"] += 1
+            log.exception("node %d: error handling frame 0x%03X", self.node_id, cid)
+
+    def _on_rpdo(self, rx: tuple, data: bytearray) -> None:
+        st, setters = rx
+        if len(data) < st.size:
+            self.stats["rpdo_length_errors"] += 1
+            return
+        self.stats["rpdo"] += 1
+        for setter, value in zip(setters, st.unpack_from(data)):
+            setter(value)
+
+    def _on_sync(self) -> None:
+        now = time.monotonic()
+        self._last_sync = now
+        self.stats["syncs"] += 1
+        p = self.plant
+        running = (self._sm.state is State.OPERATION_ENABLED and self._mode == Mode.CST
+                   and self._nmt == L.HB_OPERATIONAL)
+        if running:
+            if self._first:
+                self._first = False
+            else:
+                p.step(self._force_N())
+                self.stats["steps"] += 1
+                if self._overload_ms > 0:
+                    self._sat_time = self._sat_time + self.sample_time_s if p.saturated else 0.0
+                    if self._sat_time * 1000.0 > self._overload_ms:
+                        self._fault(L.EC_OVERLOAD)
+        else:
+            p.step(0.0)
+            self.stats["steps"] += 1
+        if self._nmt == L.HB_OPERATIONAL:
+            vals = None
+            for pdo in self._tpdo:
+                if not pdo.valid or not pdo.objects:
+                    continue
+                pdo.countdown -= 1
+                if pdo.countdown > 0:
+                    continue
+                pdo.countdown = pdo.trans_type
+                if vals is None:
+                    vals = self._sample_values()
+                self._send(pdo.cob_id, pdo.struct.pack(*[vals[o] for o in pdo.objects]))
+                self.stats["tpdo"] += 1
+
+    def _on_nmt(self, data: bytearray) -> None:
+        if len(data) < 2 or data[1] not in (0, self.node_id):
+            return
+        cmd = data[0]
+        old = self._nmt
+        if cmd == L.NMT_START:
+            new = L.HB_OPERATIONAL
+        elif cmd == L.NMT_STOP:
+            new = L.HB_STOPPED
+        elif cmd == L.NMT_PRE_OPERATIONAL:
+            new = L.HB_PRE_OPERATIONAL
+        elif cmd in (L.NMT_RESET_NODE, L.NMT_RESET_COMMUNICATION):
+            if old == L.HB_OPERATIONAL and self._sm.state is State.OPERATION_ENABLED:
+                self._fault(EC_COMMUNICATION)
+            if cmd == L.NMT_RESET_NODE:
+                self._reset_application()
+            self._nmt = L.HB_BOOTUP
+            self._send(self._cob_hb, L.heartbeat_payload(L.HB_BOOTUP))
+            self._nmt = L.HB_PRE_OPERATIONAL
+            return
+        else:
+            return
+        if old == L.HB_OPERATIONAL and new != old and self._sm.state is State.OPERATION_ENABLED:
+            self._fault(EC_COMMUNICATION)
+        if new == L.HB_OPERATIONAL and old != new:
+            for pdo in self._tpdo:
+                pdo.countdown = pdo.trans_type
+        self._nmt = new
+        log.debug("node %d: NMT %s -> %s", self.node_id, L.NMT_STATE_NAMES.get(old),
+                  L.NMT_STATE_NAMES.get(new))
+
+    def _reset_application(self) -> None:
+        self._sm = Cia402StateMachine()
+        self._sm.initialised()
+        self._mode = 0
+        self._target = self._offset = 0
+
+    # -- drive ------------------------------------------------------------------------------
+    def _force_N(self) -> float:
+        pm = self._target + self._offset
+        lim = self._max_torque
+        pm = lim if pm > lim else (-lim if pm < -lim else pm)
+        return pm * self.rated_force_N / 1000.0
+
+    def _apply_controlword(self, cw: int) -> None:
+        before = self._sm.state
+        after = self._sm.apply_controlword(cw)
+        if after is before:
+            return
+        if after is State.OPERATION_ENABLED:
+            self._first = True
+            self._sat_time = 0.0
+            self._oe_since = time.monotonic()
+        if before is State.FAULT:
+            self._send_emcy(L.EC_NO_ERROR, 0)
+        log.debug("node %d: %s -> %s (cw 0x%04X)", self.node_id, before.value, after.value, cw)
+
+    def _set_target(self, v: int) -> None:
+        self._target = int(v)
+
+    def _set_offset(self, v: int) -> None:
+        self._offset = int(v)
+
+    def _set_mode(self, v: int) -> None:
+        if v in (Mode.NO_MODE, Mode.CST):
+            self._mode = int(v)
+
+    def _set_max_torque(self, v: int) -> None:
+        self._max_torque = int(v)
+
+    def _fault(self, code: int) -> None:
+        if self._sm.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            return
+        self._sm.fault(code)
+        log.warning("node %d: fault 0x%04X (%s)", self.node_id, code, L.emcy_meaning(code))
+        self._send_emcy(code, self._error_register())
+
+    def _error_register(self) -> int:
+        code = self._sm.error_code
+        if self._sm.state is not State.FAULT or not code:
+            return 0
+        reg = L.ERR_REG_GENERIC
+        if code & 0xF000 == 0x2000:
+            reg |= L.ERR_REG_CURRENT
+        elif code & 0xFF00 in (0x8100, 0x8200) or code == L.EC_SYNC_LOST:
+            reg |= L.ERR_REG_COMMUNICATION
+        elif code & 0xFF00 == 0x8600:
+            reg |= L.ERR_REG_PROFILE
+        elif code & 0xFF00 == 0xFF00:
+            reg |= L.ERR_REG_MANUFACTURER
+        return reg
+
+    def _send_emcy(self, code: int, register: int) -> None:
+        if self._nmt in (L.HB_PRE_OPERATIONAL, L.HB_OPERATIONAL):
+            self._send(self._cob_emcy, L.pack_emcy(code, register))
+            self.stats["emcy"] += 1
+
+    def _sample_values(self) -> dict:
+        """Every mappable object's value now, as the TPDOs carry it."""
+        p = self.plant
+        rated = self.rated_force_N
+        return {
+            (0x6041, 0): self._sm.statusword,
+            (0x6064, 0): _clamp_int(p.measured_position() * self.counts_per_m, _I32),
+            (0x6077, 0): _clamp_int(p.applied_force * 1000.0 / rated, _I16),
+            (0x606C, 0): _clamp_int(p.v * self.counts_per_m, _I32),
+            (0x603F, 0): self._sm.error_code,
+            (0x6061, 0): self._mode,
+            (0x2001, 0): _clamp_int(p.contact_force * 1000.0, _I32),
+            (0x6040, 0): self._sm.controlword,
+            (0x6060, 0): self._mode,
+            (0x6071, 0): self._target,
+            (0x60B2, 0): self._offset,
+            (0x6072, 0): self._max_torque,
+        }
+
+    # -- heartbeat and SYNC watchdog ----------------------------------------------------------
+    def _sync_timeout_s(self) -> float:
+        """0 when the watchdog is off."""
+        if self._sync_lost_periods <= 0:
+            return 0.0
+        period = self._cycle_us / 1e6 if self._cycle_us > 0 else self.sample_time_s
+        return max(self._sync_lost_periods * period, self.sync_lost_min_s)
+
+    def _timer_loop(self) -> None:
+        next_hb = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            hb_s = self._hb_ms / 1000.0
+            if hb_s > 0 and now >= next_hb:
+                if self._heartbeat_on:
+                    self._send(self._cob_hb, L.heartbeat_payload(self._nmt))
+                next_hb = next_hb + hb_s if next_hb + hb_s > now else now + hb_s
+            elif hb_s <= 0:
+                next_hb = now + 0.02
+            with self._lock:
+                t_out = self._sync_timeout_s()
+                if (t_out > 0 and self._sm.state is State.OPERATION_ENABLED
+                        and self._nmt == L.HB_OPERATIONAL
+                        and now - max(self._last_sync, self._oe_since) > t_out):
+                    log.warning("node %d: no SYNC for %.3f s", self.node_id,
+                                now - max(self._last_sync, self._oe_since))
+                    self._fault(L.EC_SYNC_LOST)
+            wait = min(next_hb - time.monotonic(), 0.02)
+            self._stop.wait(max(wait, 0.0005))
+
+    # -- SDO server callbacks (called under self._lock from the reader thread) ----------------
+    def _pdo_from_od(self, od, com_index: int, map_index: int, number: int) -> _Pdo:
+        com, mp = od[com_index], od[map_index]
+        entries = [int(mp[i].default or 0) if i in mp else 0 for i in range(1, 9)]
+        return _Pdo(number, int(com[1].default), int(com[2].default), int(mp[0].default), entries)
+
+    def _rebuild_rpdo(self) -> None:
+        table = {}
+        for pdo in self._rpdo:
+            if pdo.valid and pdo.objects:
+                table[pdo.cob_id] = (pdo.struct, [self._rpdo_setters[o] for o in pdo.objects])
+        self._rpdo_by_cob = table
+
+    def _pdo_of(self, index: int) -> tuple[_Pdo, bool] | None:
+        for base, lst in ((0x1400, self._rpdo), (0x1600, self._rpdo),
+                          (0x1800, self._tpdo), (0x1A00, self._tpdo)):
+            if base <= index < base + len(lst):
+                return lst[index - base], base in (0x1600, 0x1A00)
+        return None
+
+    def _on_sdo_read(self, index: int, subindex: int, od, **_: object):
+        s = self._sm
+        if index == 0x6041:
+            return s.statusword
+        if index == 0x603F:
+            return s.error_code
+        if index == 0x1001:
+            return self._error_register()
+        if index in (0x6064, 0x6077, 0x606C, 0x2001, 0x6040, 0x6060, 0x6071, 0x60B2, 0x6072):
+            return self._sample_values()[(index, 0)]
+        if index == 0x6061:
+            return self._mode
+        if index == 0x6076:
+            return int(round(self.rated_force_N * 1000.0))
+        if index == 0x1006:
+            return self._cycle_us
+        if index == 0x1017:
+            return self._hb_ms
+        if index == 0x2002:
+            return self._overload_ms
+        if index == 0x2003:
+            return self._sync_lost_periods
+        found = self._pdo_of(index)
+        if found is not None:
+            pdo, is_map = found
+            if is_map:
+                return pdo.count if subindex == 0 else pdo.entries[subindex - 1]
+            if subindex == 1:
+                return pdo.cob_raw
+            if subindex == 2:
+                return pdo.trans_type
+        return None
+
+    def _on_sdo_write(self, index: int, subindex: int, od, data: bytes, **_: object) -> None:
+        value = od.decode_raw(data)
+        if index == 0x6040:
+            self._apply_controlword(value)
+        elif index == 0x6060:
+            if value not in (Mode.NO_MODE, Mode.CST):
+                raise SdoAbortedError(ABORT_VALUE_RANGE)
+            self._mode = value
+        elif index == 0x6071:
+            self._target = value
+        elif index == 0x60B2:
+            self._offset = value
+        elif index == 0x6072:
+            self._max_torque = value
+        elif index == 0x1005:
+            if value & 0x7FF != L.COB_SYNC or value & 0x40000000:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # SYNC consumer on 0x080 only
+        elif index == 0x1006:
+            if value != 0 and abs(value - self.sample_time_s * 1e6) > 0.5:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # the plant's period is fixed
+            self._cycle_us = value if value else int(round(self.sample_time_s * 1e6))
+        elif index == 0x1017:
+            self._hb_ms = value
+        elif index == 0x2002:
+            self._overload_ms = value
+        elif index == 0x2003:
+            self._sync_lost_periods = value
+        else:
+            found = self._pdo_of(index)
+            if found is not None:
+                self._write_pdo_param(found[0], found[1], index, subindex, value)
+
+    def _write_pdo_param(self, pdo: _Pdo, is_map: bool, index: int, sub: int, value: int) -> None:
+        is_rpdo = index < 0x1800
+        if is_map:
+            if pdo.valid:
+                raise SdoAbortedError(ABORT_DEVICE_STATE)  # invalidate the PDO first
+            if sub == 0:
+                if value > 8:
+                    raise SdoAbortedError(ABORT_VALUE_RANGE)
+                try:
+                    L.compile_map(pdo.entries[:value])
+                except ValueError as exc:
+                    raise SdoAbortedError(ABORT_PDO_LENGTH if "exceeds" in str(exc)
+                                          else ABORT_NOT_MAPPABLE) from None
+                if is_rpdo and not all(o in self._rpdo_setters for o in
+                                       L.compile_map(pdo.entries[:value])[1]):
+                    raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+                pdo.count = value
+                pdo.compile()
+            else:
+                if pdo.count != 0:
+                    raise SdoAbortedError(ABORT_DEVICE_STATE)  # write sub 0 = 0 first
+                if value:
+                    try:
+                        L.compile_map([value])
+                    except ValueError:
+                        raise SdoAbortedError(ABORT_NOT_MAPPABLE) from None
+                pdo.entries[sub - 1] = value
+        elif sub == 1:
+            new_valid = not value & L.COB_ID_INVALID
+            if value & 0x1FFFF800 or value & 0x20000000:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # 11-bit ids only
+            if pdo.valid and new_valid and value & 0x7FF != pdo.cob_id:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # change the id only while invalid
+            pdo.cob_raw = value
+            if new_valid:
+                pdo.countdown = pdo.trans_type
+        elif sub == 2:
+            ok = (0 <= value <= 240 or value >= 254) if is_rpdo else 1 <= value <= 240
+            if not ok:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)
+            pdo.trans_type = value
+            pdo.countdown = max(value, 1)
+        if is_rpdo:
+            self._rebuild_rpdo()
+
+
+# -- stand-alone servo ----------------------------------------------------------------------
+def run_servo(cfg, *, bus: can.BusABC | None = None, stop_event: threading.Event | None = None,
+              ready_callback=None, out=None) -> int:
+    """Run a virtual servo node for ``cfg`` (a :class:`hil.config.RunConfig`) until
+    ``stop_event`` is set (or SIGINT/SIGTERM when called from the main thread without one).
+
+    Opens the python-can bus from ``cfg.drive.bus`` unless ``bus`` is given (then the caller
+    owns it), prints one ready line to ``out`` (default stdout) and calls
+    ``ready_callback(node)``. Returns 0.
+    """
+    from drivers.canopen_drive import bus_description, open_bus
+    from virtual_servo.plant import plant_from_config
+
+    d = cfg.drive
+    plant = plant_from_config(cfg.plant, cfg.sample_time_s, cfg.seed)
+    own = bus is None
+    if own:
+        bus = open_bus(d.bus)
+    stop = stop_event if stop_event is not None else threading.Event()
+    old_handlers = {}
+    if stop_event is None and threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(sig, lambda *_: stop.set())
+    node = None
+    try:
+        node = VirtualServoNode(bus, d.node_id, plant, cfg.sample_time_s, d.rated_force_N,
+                                d.counts_per_m, heartbeat_period_s=d.heartbeat_period_s)
+        print(f"servo node {d.node_id} ready on {bus_description(d.bus)} "
+              f"(Ts {cfg.sample_time_s * 1e3:g} ms, rated {d.rated_force_N:g} N)",
+              file=out or sys.stdout, flush=True)
+        if ready_callback is not None:
+            ready_callback(node)
+        while not stop.wait(0.2):
+            exc = node._notifier.exception
+            if exc is not None:
+                raise exc
+    finally:
+        if node is not None:
+            node.close()
+        if own:
+            bus.shutdown()
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+    return 0
+
+
+__all__ = ["EDS_PATH", "VirtualServoNode", "run_servo"]

@@ -166,6 +166,7 @@ ERR_REG_MANUFACTURER = 0x80
 # error codes this project uses (CiA 301 / CiA 402)
 EC_NO_ERROR = 0x0000
 EC_OVERLOAD = 0x2310  # continuous over current: force at the limit for too long
+EC_COMMUNICATION = 0x8100  # communication, generic: NMT left OPERATIONAL in Operation Enabled
 EC_HEARTBEAT = 0x8130  # life guard / heartbeat error
 EC_PDO_LENGTH = 0x8210  # PDO not processed due to length error
 EC_FOLLOWING_ERROR = 0x8611
@@ -180,6 +181,7 @@ EMCY_MEANING: dict[int, str] = {
     0x4310: "drive temperature",
     0x5530: "EEPROM error",
     0x6320: "parameter error",
+    EC_COMMUNICATION: "communication error (NMT left OPERATIONAL while Operation Enabled)",
     0x8110: "CAN overrun",
     0x8120: "CAN in error passive mode",
     EC_HEARTBEAT: "life guard or heartbeat error",

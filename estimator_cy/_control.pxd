@@ -22,6 +22,8 @@ cdef class MasterSide:
     cdef public double x_m, v_m, zc, ufp, um, uf, x_d, v_d
     cdef public double u, u_prev, u_prev2
     cdef public double x_pred, v_pred, d_cdob, u_f, y_f
+    cdef public double dither_std, dither, hp_a, hpu, hpy, hp_u_prev, hp_y_prev, u_fe, y_fe
+    cdef unsigned long long rng
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil
     cdef double step(self, double x_fb, double v_fb, double x_ref, double v_ref,
                      double delay_s) noexcept nogil
@@ -29,4 +31,5 @@ cdef class MasterSide:
 
 cdef class DelayShaper:
     cdef public double value, target, max_step, lo, hi
+    cdef public double lam, lead, ts, s0, st, sr, stt, str_, slope, min_weight
     cdef double update(self, double raw, bint accept) noexcept nogil

@@ -4,7 +4,8 @@
 Discrete first-order low-pass used throughout: y_k = y_{k-1} + a (x_k - y_{k-1}),
 a = g Ts / (1 + g Ts), with the cutoff g in rad/s. Units are SI (m, s, N, kg).
 """
-from libc.math cimport sin, floor, M_PI, isfinite
+from libc.math cimport sin, floor, M_PI, isfinite, sqrt, log, cos
+from libc.stdint cimport uint64_t
 import numpy as np
 
 KIND_NONE = 0
@@ -18,6 +19,20 @@ KINDS = {"none": KIND_NONE, "smith": KIND_SMITH, "cdob": KIND_CDOB,
 cpdef double lpf_coefficient(double cutoff_rad_s, double ts):
     """The low-pass coefficient a = g Ts / (1 + g Ts) for cutoff g [rad/s] and period Ts [s]."""
     return cutoff_rad_s * ts / (1.0 + cutoff_rad_s * ts)
+
+
+cdef inline uint64_t _splitmix64(uint64_t* s) noexcept nogil:
+    s[0] += <uint64_t>0x9E3779B97F4A7C15
+    cdef uint64_t z = s[0]
+    z = (z ^ (z >> 30)) * <uint64_t>0xBF58476D1CE4E5B9
+    z = (z ^ (z >> 27)) * <uint64_t>0x94D049BB133111EB
+    return z ^ (z >> 31)
+
+
+cdef inline double _gauss(uint64_t* s) noexcept nogil:
+    cdef double u1 = ((_splitmix64(s) >> 11) + 0.5) * (1.0 / 9007199254740992.0)
+    cdef double u2 = ((_splitmix64(s) >> 11) + 0.5) * (1.0 / 9007199254740992.0)
+    return sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2)
 
 
 cdef class LowPass:
@@ -115,7 +130,8 @@ cdef class MasterSide:
 
     def __init__(self, int kind, double ts, double mass_kg, double kp, double kv,
                  double cdob_cutoff_rad_s, double history_s, double velocity_cutoff_rad_s=1000.0,
-                 bint match_velocity_filter=True):
+                 bint match_velocity_filter=True, double dither_N=0.0,
+                 double prewhiten_rad_s=0.0, unsigned long long seed=0):
         if kind not in (0, 1, 2, 3):
             raise ValueError(f"kind must be 0..3, got {kind}")
         self.kind = kind
@@ -128,6 +144,9 @@ cdef class MasterSide:
         self.match_velocity_filter = match_velocity_filter
         self.ac = lpf_coefficient(cdob_cutoff_rad_s, ts)
         self.av = lpf_coefficient(velocity_cutoff_rad_s, ts)
+        self.dither_std = dither_N
+        self.hp_a = 1.0 / (1.0 + prewhiten_rad_s * ts) if prewhiten_rad_s > 0.0 else 1.0
+        self.rng = seed * <uint64_t>0x2545F4914F6CDD1D + <uint64_t>0x9E37
         self.hist_len = <Py_ssize_t>(history_s / ts) + 2
         self.hist_x = np.zeros(self.hist_len)
         self.hist_v = np.zeros(self.hist_len)
@@ -154,6 +173,9 @@ cdef class MasterSide:
         self.d_cdob = 0.0
         self.u_f = 0.0
         self.y_f = 0.0
+        self.dither = 0.0
+        self.hpu = self.hpy = self.hp_u_prev = self.hp_y_prev = 0.0
+        self.u_fe = self.y_fe = 0.0
 
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil:
         """Model position (or velocity) ``delay_samples`` samples ago, interpolated."""
@@ -206,6 +228,18 @@ cdef class MasterSide:
             self.u_f = self.uf
         else:
             self.u_f = self.ufp
+        # Estimator inputs: the same first-order high-pass on both (keeps the lag, removes
+        # the slow trend that makes Pearson correlation blind to shifts).
+        if self.hp_a < 1.0:
+            self.hpu = self.hp_a * (self.hpu + self.u_f - self.hp_u_prev)
+            self.hpy = self.hp_a * (self.hpy + self.y_f - self.hp_y_prev)
+            self.hp_u_prev = self.u_f
+            self.hp_y_prev = self.y_f
+            self.u_fe = self.hpu
+            self.y_fe = self.hpy
+        else:
+            self.u_fe = self.u_f
+            self.y_fe = self.y_f
         # Prediction.
         if self.kind == 1 or self.kind == 3:
             dsamp = delay_s / ts
@@ -218,6 +252,10 @@ cdef class MasterSide:
             self.x_pred = x_fb
             self.v_pred = v_fb
         self.u = self.mn * (self.kp * (x_ref - self.x_pred) + self.kv * (v_ref - self.v_pred))
+        if self.dither_std > 0.0:
+            # Persistent excitation for the delay estimator: a small seeded white force.
+            self.dither = self.dither_std * _gauss(&self.rng)
+            self.u += self.dither
         if not isfinite(self.u):
             self.u = 0.0
         self.u_prev2 = self.u_prev
@@ -230,29 +268,64 @@ cdef class MasterSide:
 
 
 cdef class DelayShaper:
-    """Gate, hold and rate-limit a raw delay estimate [s] before it reaches the Smith predictor.
+    """Gate, hold, extrapolate and rate-limit a raw delay estimate [s] for the Smith predictor.
 
-    update(raw, accept): when accept and raw is finite, raw (clamped to [lo, hi]) becomes the
-    target; otherwise the last target is held. The output moves toward the target by at most
-    ``max_rate_s_per_s * ts`` per step.
+    update(raw, accept): accepted finite raw values (clamped to [lo, hi]) enter an exponentially
+    weighted linear fit over time (time constant ``trend_tau_s``); the target is the fit's value
+    now plus its slope times ``lead_s`` — a correlation window estimates the delay about half a
+    window ago, so the lead brings it to the present. Without a fit (``trend_tau_s`` = 0) the
+    target is the raw value. Rejected or non-finite raw values hold the last target. The output
+    moves toward the target by at most ``max_rate_s_per_s * ts`` per step.
     """
 
     def __init__(self, double initial_s, double max_rate_s_per_s, double ts, double lo=0.0,
-                 double hi=1e9):
+                 double hi=1e9, double trend_tau_s=0.0, double lead_s=0.0):
         self.value = initial_s
         self.target = initial_s
         self.max_step = max_rate_s_per_s * ts
         self.lo = lo
         self.hi = hi
+        self.ts = ts
+        self.lam = 1.0 - ts / trend_tau_s if trend_tau_s > 0.0 else 0.0
+        self.lead = lead_s
+        self.min_weight = 0.2 * trend_tau_s / ts if trend_tau_s > 0.0 else 0.0
+        self.s0 = self.st = self.sr = self.stt = self.str_ = 0.0
+        self.slope = 0.0
 
     cdef double update(self, double raw, bint accept) noexcept nogil:
-        cdef double step
+        cdef double step, a, lam = self.lam, h = self.ts, den, icpt
+        if lam > 0.0:
+            # Decay, then move the time origin to now (older samples at negative times).
+            self.s0 *= lam
+            self.st = lam * self.st
+            self.sr *= lam
+            self.stt *= lam
+            self.str_ *= lam
+            self.stt = self.stt - 2.0 * h * self.st + h * h * self.s0
+            self.str_ = self.str_ - h * self.sr
+            self.st = self.st - h * self.s0
         if accept and isfinite(raw):
             if raw < self.lo:
                 raw = self.lo
             if raw > self.hi:
                 raw = self.hi
-            self.target = raw
+            if lam > 0.0:
+                self.s0 += 1.0
+                self.sr += raw
+                den = self.s0 * self.stt - self.st * self.st
+                if self.s0 >= self.min_weight and den > 1e-30:
+                    self.slope = (self.s0 * self.str_ - self.st * self.sr) / den
+                    icpt = (self.sr - self.slope * self.st) / self.s0
+                    self.target = icpt + self.slope * self.lead
+                else:
+                    self.slope = 0.0
+                    self.target = raw
+            else:
+                self.target = raw
+            if self.target < self.lo:
+                self.target = self.lo
+            if self.target > self.hi:
+                self.target = self.hi
         step = self.target - self.value
         if step > self.max_step:
             step = self.max_step

@@ -21,16 +21,19 @@ How it stays O(L) per sample and accurate
 * Cross sums ``C[n] = sum_i u[k-n-i] y[k-i]`` (i < W): per step add ``u[k-n] y[k]`` and remove
   ``u[k-n-W] y[k-W]``; the add/remove, the Pearson numerator and the running maximum are one fused
   SIMD pass (SSE2, the x86-64 baseline; plain C elsewhere).
-* Offset removal: samples are stored minus a reference offset per channel (the window mean when the
-  sums are (re)built). Every ``W`` samples the window sums are recomputed exactly and, if a
-  channel's window mean has wandered beyond one standard deviation, the offset is moved to that mean:
-  the buffers are shifted and every sum is re-expressed analytically
-  (``C' = C - b Su - a Sy + W a b`` etc.), O(W + L). So a DC offset of 1e6 costs no precision.
+* Offset removal: samples are stored minus a reference offset per channel (initially the first
+  finite sample). Every ``W`` samples the window sums are recomputed exactly and, if a channel's
+  window mean has wandered beyond one standard deviation, the offset is moved to that mean: the
+  buffers are shifted and every sum re-expressed analytically (``C' = C - b Su - a Sy + W a b``,
+  ``B' = B - a A``, ...), O(W + L). The cancellation in ``W C - Su Sy`` then costs about
+  ``eps (1 + mean^2/var)``, so a DC offset of 1e6 costs no precision.
 * Drift control: every ``recompute_every`` samples one lag's ``C[n]`` is recomputed exactly from the
   buffers (cycling through the lags), and the window sums exactly every ``W`` samples.
-* Non-finite input: the sample is stored as 0 (harmless) and the incremental sums are frozen; once
-  the last bad sample has left the history the windows span, everything is rebuilt exactly from
-  the buffers (O(W L), once), so nothing is poisoned. The same rebuild ends the warm-up.
+* Non-finite input is stored as the channel's offset (0 in the buffer) and the sums run on: they
+  stay exactly consistent with the stored history and are never poisoned, and once the bad sample
+  has left every window nothing of it remains (reason ``"non_finite"`` until then). No O(W L)
+  rebuild is ever needed, so there is no latency spike at the end of warm-up or after a dropout;
+  warm-up likewise starts from zero-filled windows.
 """
 import numpy as np
 
@@ -186,6 +189,7 @@ cdef extern from *:
             return j;
         }
     }
+
     """
     int SHE_BLOCK
     double SHE_NUM_FLAT
@@ -218,7 +222,9 @@ cdef double* _alloc(Py_ssize_t n) except NULL:
 cdef class DelayEstimator:
     """Incremental delay estimator: lag (samples) of maximum Pearson correlation of ``y`` with ``u``.
 
-    Parameters (all lags and windows in samples)
+    All lags and windows are in samples.
+
+    Parameters
     ----------
     window : int >= 2
         ``W``, the correlation window.
@@ -260,7 +266,7 @@ cdef class DelayEstimator:
     cdef double* bmax
     cdef Py_ssize_t pu, py, pr
     cdef long long k, last_bad_u, last_bad_y
-    cdef bint dirty
+    cdef bint off_u_set, off_y_set
     cdef double off_u, off_y, Su0, Suu0, Sy, Syy, var_thr
     cdef Py_ssize_t ccount, jc, wcount
     cdef double _lag, _rmax, _isdy
@@ -271,6 +277,9 @@ cdef class DelayEstimator:
     def __cinit__(self, *args, **kwargs):
         self.ubuf = self.ybuf = self.ringA = self.ringB = self.ringS = NULL
         self.C = self.raw = self.bmax = NULL
+        self._reason = R_WARMING
+        self._lag = self._rmax = self._isdy = NAN
+        self._peak = -1
 
     def __init__(self, window, max_lag, min_lag=0, decimation=1, *, min_variance=1e-12,
                  min_peak=0.5, ambiguity=0.02, ambiguity_min_separation=_DEFAULT_SEP,
@@ -329,7 +338,7 @@ cdef class DelayEstimator:
         self.pu = self.py = self.pr = 0
         self.k = 0
         self.last_bad_u = self.last_bad_y = -(1LL << 62)
-        self.dirty = True
+        self.off_u_set = self.off_y_set = False
         self.off_u = self.off_y = 0.0
         self.Su0 = self.Suu0 = self.Sy = self.Syy = 0.0
         self.ccount = self.jc = self.wcount = 0
@@ -387,34 +396,6 @@ cdef class DelayEstimator:
         she_sums(self.ubuf + self.pu, self.window, &self.Su0, &self.Suu0)
         she_sums(self.ybuf + self.py, self.window, &self.Sy, &self.Syy)
         self._ring_set(0, self.Su0, self.Suu0)
-
-    cdef void _rebuild(self) noexcept nogil:
-        """Recompute every sum exactly from the buffers (end of warm-up, after non-finite input)."""
-        cdef Py_ssize_t W = self.window, d, j, i
-        cdef double s, ss, a, b
-        she_sums(self.ubuf + self.pu, W, &s, &ss)
-        a = s / <double> W
-        she_sums(self.ybuf + self.py, W, &s, &ss)
-        b = s / <double> W
-        for i in range(2 * self.NU):
-            self.ubuf[i] -= a
-        for i in range(2 * self.NY):
-            self.ybuf[i] -= b
-        self.off_u += a
-        self.off_y += b
-        for d in range(self.M):
-            she_sums(self.ubuf + self.pu + d, W, &s, &ss)
-            self._ring_set(d, s, ss)
-            if d == 0:
-                self.Su0 = s
-                self.Suu0 = ss
-        she_sums(self.ybuf + self.py, W, &self.Sy, &self.Syy)
-        for j in range(self.L):
-            self.C[j] = she_dot(self.ubuf + self.pu + self.min_lag + j, self.ybuf + self.py, W)
-        self.dirty = False
-        self.ccount = 0
-        self.jc = 0
-        self.wcount = 0
 
     cdef void _maintain(self) noexcept nogil:
         """Drift control after an incremental step."""
@@ -518,79 +499,78 @@ cdef class DelayEstimator:
 
     cdef double _step(self, double u, double y) noexcept nogil:
         cdef Py_ssize_t W = self.window
-        cdef bint good_u = isfinite(u)
-        cdef bint good_y = isfinite(y)
         cdef bint ev
-        cdef double ub, yb, un, uo, yn, yo, du, a, b, isd, best
-        cdef Py_ssize_t jb, i
+        cdef double ub = 0.0, yb = 0.0, uo, yo, best
+        cdef Py_ssize_t jb
         self.k += 1
-        # advance the three ring heads (newest sample at the head, older at higher indices)
+        # a non-finite sample is stored as the channel's offset (0 here): harmless for the sums,
+        # which stay exactly consistent with the stored history; the gate reports "non_finite"
+        # until it has left every window, after which nothing of it remains
+        if isfinite(u):
+            if not self.off_u_set:
+                self.off_u = u          # first finite sample: initial reference offset
+                self.off_u_set = True
+            ub = u - self.off_u
+        else:
+            self.last_bad_u = self.k
+        if isfinite(y):
+            if not self.off_y_set:
+                self.off_y = y
+                self.off_y_set = True
+            yb = y - self.off_y
+        else:
+            self.last_bad_y = self.k
+        # advance the three ring heads (newest sample at the head, older ones at higher indices)
         self.pu = (self.pu - 1) if self.pu > 0 else (self.NU - 1)
         self.py = (self.py - 1) if self.py > 0 else (self.NY - 1)
         self.pr = (self.pr - 1) if self.pr > 0 else (self.M - 1)
-        ub = (u - self.off_u) if good_u else 0.0
-        yb = (y - self.off_y) if good_y else 0.0
         self.ubuf[self.pu] = ub
         self.ubuf[self.pu + self.NU] = ub
         self.ybuf[self.py] = yb
         self.ybuf[self.py + self.NY] = yb
-        if not good_u:
-            self.last_bad_u = self.k
-            self.dirty = True
-        if not good_y:
-            self.last_bad_y = self.k
-            self.dirty = True
-        ev = (self.k % self.decimation) == 0
-
-        if self.dirty:
-            if ev:
-                if self.k < W + self.max_lag:
-                    self._set(R_WARMING, NAN, NAN, -1)
-                    self._corr_ok = False
-                elif (self.k - self.last_bad_u < W + self.max_lag
-                      or self.k - self.last_bad_y < W):
-                    self._set(R_NON_FINITE, NAN, NAN, -1)
-                    self._corr_ok = False
-                else:
-                    self._rebuild()
-                    jb = she_update_eval(self.C, self.ubuf + self.pu + self.min_lag,
-                                         self.ubuf + self.pu + self.min_lag + W, 0.0, 0.0,
-                                         self.ringA + self.pr + self.min_lag,
-                                         self.ringB + self.pr + self.min_lag,
-                                         self.Sy, self.raw, self.bmax, self.L, &best)
-                    self._finish(jb, best)
-            return self._lag
 
         # incremental window sums and this step's ring coefficients
-        un = ub
         uo = self.ubuf[self.pu + W]
-        yn = yb
         yo = self.ybuf[self.py + W]
-        self.Su0 += un - uo
-        self.Suu0 += un * un - uo * uo
-        self.Sy += yn - yo
-        self.Syy += yn * yn - yo * yo
+        self.Su0 += ub - uo
+        self.Suu0 += ub * ub - uo * uo
+        self.Sy += yb - yo
+        self.Syy += yb * yb - yo * yo
         self._ring_set(0, self.Su0, self.Suu0)
+        ev = (self.k % self.decimation) == 0
+        if ev and self.k < W + self.max_lag:
+            self._set(R_WARMING, NAN, NAN, -1)
+            self._corr_ok = False
+            ev = False
+        elif ev and (self.k - self.last_bad_u < W + self.max_lag
+                     or self.k - self.last_bad_y < W):
+            self._set(R_NON_FINITE, NAN, NAN, -1)
+            self._corr_ok = False
+            ev = False
         if ev:
             jb = she_update_eval(self.C, self.ubuf + self.pu + self.min_lag,
-                                 self.ubuf + self.pu + self.min_lag + W, yn, yo,
+                                 self.ubuf + self.pu + self.min_lag + W, yb, yo,
                                  self.ringA + self.pr + self.min_lag,
                                  self.ringB + self.pr + self.min_lag,
                                  self.Sy, self.raw, self.bmax, self.L, &best)
             self._finish(jb, best)
         else:
             she_update(self.C, self.ubuf + self.pu + self.min_lag,
-                       self.ubuf + self.pu + self.min_lag + W, yn, yo, self.L)
+                       self.ubuf + self.pu + self.min_lag + W, yb, yo, self.L)
         self._maintain()
         return self._lag
 
     # ------------------------------------------------------------------ Python API
     def update(self, double u, double y):
         """Feed one sample pair; return the lag estimate [samples, sub-sample refined] or nan."""
+        if self.ubuf == NULL:
+            raise RuntimeError("DelayEstimator not initialised")
         return self._step(u, y)
 
     def update_many(self, u, y):
         """Feed arrays of samples; return the per-sample outputs of :meth:`update` (float64)."""
+        if self.ubuf == NULL:
+            raise RuntimeError("DelayEstimator not initialised")
         ua = np.ascontiguousarray(u, dtype=np.float64)
         ya = np.ascontiguousarray(y, dtype=np.float64)
         if ua.ndim != 1 or ya.ndim != 1 or ua.shape[0] != ya.shape[0]:
@@ -641,7 +621,7 @@ cdef class DelayEstimator:
         out = np.full(self.L, np.nan)
         cdef double[::1] ov = out
         cdef Py_ssize_t j
-        if self._corr_ok:
+        if self._corr_ok and self.raw != NULL:
             for j in range(self.L):
                 ov[j] = self.raw[j] * self._isdy
         return out

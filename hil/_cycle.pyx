@@ -195,6 +195,9 @@ cdef class LoopCore:
     cdef public Py_ssize_t low_conf_cycles, low_conf_count
     cdef public bint fallback_active
     cdef double fb_x, fb_v, fb_fext
+    cdef double[::1] pend_val
+    cdef public double contact_a, fext_filtered
+    cdef Py_ssize_t pend_len, pend_pos, pend_clean
     cdef public double x_init
 
     def __init__(self, RobotSide robot, MasterSide master, DelayShaper shaper,
@@ -204,7 +207,8 @@ cdef class LoopCore:
                  double min_pos, double max_pos, double following_limit=0.0,
                  int force_limit_cycles=0, int delay_source=0, bint adaptive=False,
                  double fixed_delay=0.0, double contact_threshold=1e300,
-                 Py_ssize_t contact_hold=0, int low_conf_policy=0, Py_ssize_t low_conf_cycles=0, double x_init=0.0):
+                 Py_ssize_t contact_hold=0, int low_conf_policy=0, Py_ssize_t low_conf_cycles=0, double x_init=0.0,
+                 Py_ssize_t accept_delay=0, double contact_filter_rad_s=50.0):
         if rec.shape[1] != NCOL:
             raise ValueError(f"record buffer needs {NCOL} columns")
         self.robot = robot
@@ -249,6 +253,15 @@ cdef class LoopCore:
         self.fb_v = 0.0
         self.fb_fext = 0.0
         self.x_init = x_init
+        # Correlation estimates wait accept_delay cycles before they reach the shaper, and are
+        # discarded if contact shows up meanwhile: contact corrupts the window before the
+        # (delayed, thresholded) reaction force reveals it.
+        self.pend_len = accept_delay + 1
+        self.contact_a = contact_filter_rad_s * ts / (1.0 + contact_filter_rad_s * ts)
+        self.fext_filtered = 0.0
+        self.pend_val = np.full(self.pend_len, NAN)
+        self.pend_pos = 0
+        self.pend_clean = 0
 
     cpdef double cycle(self, double x, double f_ext_true, bint fresh, double lateness_s):
         """Run one cycle at index ``self.k`` for sampled position x [m]; returns force [N]."""
@@ -287,18 +300,27 @@ cdef class LoopCore:
         v_fb = self.fb_v
         if self.echo_seq >= 0:
             rtt_echo = (k - self.echo_seq - 1) * self.ts
-        contact = fabs(self.fb_fext) > self.contact_threshold
+        self.fext_filtered += self.contact_a * (self.fb_fext - self.fext_filtered)
+        contact = fabs(self.fext_filtered) > self.contact_threshold
         if contact:
             self.contact_left = self.contact_hold
         elif self.contact_left > 0:
             self.contact_left -= 1
         if self.estimate:
-            lag = self.estimator.update(master.u_f, master.y_f)
+            lag = self.estimator.update(master.u_fe, master.y_fe)
             r = self.estimator.r_max
             rtt_corr = lag * self.ts
             reason = _REASON_CODE.get(self.estimator.reason, 7)
             if self.contact_left > 0:
                 reason = 6.0
+        if self.contact_left > 0:
+            self.pend_clean = 0
+        elif self.pend_clean < self.pend_len:
+            self.pend_clean += 1
+        self.pend_val[self.pend_pos] = rtt_corr
+        self.pend_pos = (self.pend_pos + 1) % self.pend_len
+        # oldest pending estimate, usable only if no contact was seen since it was made
+        rtt_corr = self.pend_val[self.pend_pos] if self.pend_clean >= self.pend_len else NAN
         accept = False
         delay = rtt_corr
         if self.delay_source == 0:

@@ -19,9 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional, Union
 
-import yaml
-
-from hil.yamlsource import Origin, SourceMap, YamlSyntaxError, load_yaml_file
+from hil.yamlsource import Origin, SourceMap, YamlSyntaxError, load_yaml_file, load_yaml_text
 
 
 class ConfigError(ValueError):
@@ -31,8 +29,8 @@ class ConfigError(ValueError):
         self.key = key
         self.origin = origin
         self.message = message
-        where = str(origin) if origin is not None else "<config>"
-        super().__init__(f"{where}: {key}: {message}" if key else f"{where}: {message}")
+        parts = [str(origin)] if origin is not None else []
+        super().__init__(": ".join(parts + ([key] if key else []) + [message]))
 
 
 def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
@@ -175,10 +173,20 @@ class EstimatorConfig:
     min_variance: float = num(1e-10, 0.0, unit="N^2", doc="flat-window gate")
     min_peak: float = num(0.6, -1.0, 1.0, doc="weak-peak gate on r_max")
     ambiguity: float = num(0.02, 0.0, 2.0, doc="second peak within this of r_max: ambiguous")
-    contact_threshold_N: float = num(0.5, 0.0, unit="N", doc="no estimate while |f_ext| above")
+    contact_threshold_N: float = num(0.25, 0.0, unit="N",
+                                     doc="no estimate while the low-passed |f_ext_est| is above")
+    contact_filter_rad_s: float = num(50.0, 0.0, lo_open=True, unit="rad/s",
+                                      doc="low-pass of the reaction force for the contact gate")
+    accept_delay_s: float = num(0.0, 0.0, unit="s",
+                                doc="estimates wait this long; contact meanwhile discards them")
     max_rate_s_per_s: float = num(0.5, 0.0, lo_open=True, unit="s/s",
                                   doc="rate limit of the delay fed to the Smith predictor")
     match_velocity_filter: bool = True
+    trend_tau_s: float = num(0.0, 0.0, unit="s", doc="time constant of the linear trend fit, 0 = off")
+    lead_s: float = num(-1.0, -1.0, unit="s", doc="extrapolate the trend this far; -1 = half a window")
+    excitation_N: float = num(0.0, 0.0, unit="N", doc="std of a seeded white dither added to u")
+    prewhiten_rad_s: float = num(0.0, 0.0, unit="rad/s",
+                                 doc="high-pass both estimator inputs at this cutoff, 0 = off")
     observe: bool = False  # run the estimator (recorded) even when the controller does not use it
 
 
@@ -425,12 +433,10 @@ def _as_sourcemap(value: Any, origin: Origin) -> SourceMap:
 
 def _read_with_includes(path: Path, chain: tuple[Path, ...] = ()) -> SourceMap:
     path = path.resolve()
-    if path in chain:
-        raise ConfigError("include cycle: " + " -> ".join(str(p) for p in chain + (path,)))
     try:
         data = load_yaml_file(path)
     except FileNotFoundError:
-        raise ConfigError(f"file not found: {path}") from None
+        raise ConfigError("file not found", origin=Origin(str(path))) from None
     except YamlSyntaxError as exc:
         raise ConfigError(str(exc)) from None
     if data is None:
@@ -450,6 +456,9 @@ def _read_with_includes(path: Path, chain: tuple[Path, ...] = ()) -> SourceMap:
         inc_path = (path.parent / inc)
         if not inc_path.is_file():
             raise ConfigError(f"included file not found: {inc_path}", "include", inc_origin)
+        if inc_path.resolve() in chain + (path,):
+            cycle = " -> ".join(str(p) for p in chain + (path, inc_path.resolve()))
+            raise ConfigError(f"include cycle: {cycle}", "include", inc_origin)
         merged = _deep_merge(merged, _read_with_includes(inc_path, chain + (path,)))
     return _deep_merge(merged, data)
 
@@ -476,8 +485,9 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not parts:
         raise ConfigError(f"--set needs a key before '=', got {text!r}", origin=Origin("--set"))
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError as exc:
+        # The same loader as the files, so "1e-4" is a float here too.
+        value = load_yaml_text(raw, "--set") if raw.strip() else ""
+    except YamlSyntaxError as exc:
         raise ConfigError(f"value {raw!r} is not valid YAML: {exc}", key, Origin("--set")) from None
     return parts, value
 

@@ -126,10 +126,13 @@ class Session:
         c = cfg.controller
         self.master = MasterSide(KINDS[c.kind], ts, c.mass_kg, c.kp, c.kv, c.cdob_cutoff_rad_s,
                                  c.history_s, r.velocity_cutoff_rad_s,
-                                 cfg.estimator.match_velocity_filter)
+                                 cfg.estimator.match_velocity_filter,
+                                 cfg.estimator.excitation_N if needs_estimator(cfg) else 0.0,
+                                 cfg.estimator.prewhiten_rad_s, cfg.seed)
         e = cfg.estimator
+        lead = e.window_s / 2.0 if e.lead_s < 0 else e.lead_s
         self.shaper = DelayShaper(c.smith_delay_s, e.max_rate_s_per_s, ts, e.min_lag_s,
-                                  min(e.max_lag_s, c.history_s))
+                                  min(e.max_lag_s, c.history_s), e.trend_tau_s, lead)
         self.estimator = make_estimator(cfg) if needs_estimator(cfg) else None
         self.rec = np.full((min(n, RECORD_ROWS), len(ALL_COLUMNS)), np.nan)
         s = cfg.safety
@@ -145,7 +148,9 @@ class Session:
             contact_hold=int(round((e.window_s + e.max_lag_s) / ts)),
             low_conf_policy=LOW_CONFIDENCE[s.low_confidence],
             low_conf_cycles=int(round(s.low_confidence_after_s / ts)) if adaptive else 0,
-            x_init=cfg.plant.initial_position_m)
+            x_init=cfg.plant.initial_position_m,
+            accept_delay=int(round(e.accept_delay_s / ts)),
+            contact_filter_rad_s=e.contact_filter_rad_s)
         self.recorder = Recorder(self.out_dir)
 
     def _header(self) -> dict:

@@ -95,11 +95,14 @@ cdef class Plant:
         self.v = self._v0
         self.t = 0.0
         self.applied_force = 0.0
-        self.contact_force = 0.0
         self.saturated = False
         self._rng = self._seed * <uint64_t>0x2545F4914F6CDD1D + <uint64_t>1
+        # the forces at the initial state (a plant may start inside the contact object)
         self.bias_now = self._bias(self.x)
-        self.friction_now = 0.0
+        self.contact_force = self._contact(self.x, self.v)
+        self.friction_now = -self.viscous * self.v
+        if self.coulomb != 0.0:
+            self.friction_now -= self.coulomb * self.v / (fabs(self.v) + self.coulomb_velocity)
 
     cdef inline double _bias(self, double x) nogil:
         return self.bias_force + self.ripple_force * sin(2.0 * M_PI * x / self.ripple_period + self.ripple_phase)

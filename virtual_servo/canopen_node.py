@@ -59,8 +59,6 @@ ABORT_PDO_LENGTH = 0x06040042
 ABORT_DEVICE_STATE = 0x08000022
 ABORT_PARAM_INCOMPATIBLE = 0x06040043
 
-EC_COMMUNICATION = 0x8100
-
 _I16 = (-0x8000, 0x7FFF)
 _I32 = (-0x80000000, 0x7FFFFFFF)
 
@@ -337,7 +335,7 @@ class VirtualServoNode:
             new = L.HB_PRE_OPERATIONAL
         elif cmd in (L.NMT_RESET_NODE, L.NMT_RESET_COMMUNICATION):
             if old == L.HB_OPERATIONAL and self._sm.state is State.OPERATION_ENABLED:
-                self._fault(EC_COMMUNICATION)
+                self._fault(L.EC_COMMUNICATION)
             if cmd == L.NMT_RESET_NODE:
                 self._reset_application()
             self._nmt = L.HB_BOOTUP
@@ -346,12 +344,12 @@ class VirtualServoNode:
             return
         else:
             return
+        self._nmt = new  # first: no EMCY once STOPPED
         if old == L.HB_OPERATIONAL and new != old and self._sm.state is State.OPERATION_ENABLED:
-            self._fault(EC_COMMUNICATION)
+            self._fault(L.EC_COMMUNICATION)
         if new == L.HB_OPERATIONAL and old != new:
             for pdo in self._tpdo:
                 pdo.countdown = pdo.trans_type
-        self._nmt = new
         log.debug("node %d: NMT %s -> %s", self.node_id, L.NMT_STATE_NAMES.get(old),
                   L.NMT_STATE_NAMES.get(new))
 
@@ -647,4 +645,30 @@ def run_servo(cfg, *, bus: can.BusABC | None = None, stop_event: threading.Event
     return 0
 
 
-__all__ = ["EDS_PATH", "VirtualServoNode", "run_servo"]
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m virtual_servo.canopen_node DRIVE.yaml [--set key=value ...]``."""
+    import argparse
+
+    from hil.config import ConfigError, load_config
+
+    ap = argparse.ArgumentParser(prog="python -m virtual_servo.canopen_node",
+                                 description="Run the virtual servo as a CiA 402 node on the "
+                                             "python-can bus of a drive config.")
+    ap.add_argument("config", help="run/drive YAML file")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    try:
+        cfg = load_config(args.config, args.set)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return run_servo(cfg)
+
+
+__all__ = ["EDS_PATH", "VirtualServoNode", "main", "run_servo"]
+
+if __name__ == "__main__":
+    sys.exit(main())

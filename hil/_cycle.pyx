@@ -116,7 +116,7 @@ cdef class DelayLine:
 
     cdef void push(self, int64_t seq, double t, double delay, double* values) noexcept nogil:
         cdef Py_ssize_t i, j
-        cdef double u1, u2
+        cdef double u1, u2, arr
         self.sent += 1
         if self.loss > 0.0 and _uniform(&self.rng) < self.loss:
             self.lost += 1
@@ -127,34 +127,39 @@ cdef class DelayLine:
             delay += self.jitter * sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2)
             if delay < 0.0:
                 delay = 0.0
+        arr = t + delay
+        # Packets in flight that would arrive no earlier than this newer one can never be
+        # delivered (delivery does not reorder): drop them now, so the queue stays sorted by
+        # arrival time and receive() is O(1) amortised.
+        while self.size > 0 and self.arrival[(self.head + self.size - 1) % self.cap] >= arr:
+            self.size -= 1
+            self.dropped += 1
         if self.size == self.cap:
             self.head = (self.head + 1) % self.cap
             self.size -= 1
             self.overflow += 1
         i = (self.head + self.size) % self.cap
-        self.arrival[i] = t + delay
+        self.arrival[i] = arr
         self.seq[i] = seq
         for j in range(self.width):
             self.payload[i, j] = values[j]
         self.size += 1
 
     cdef bint receive(self, double t) noexcept nogil:
-        cdef Py_ssize_t n, i, last = -1, j
+        cdef Py_ssize_t n = 0, i, j
         cdef double tt = t + 1e-9
-        for n in range(self.size):
-            i = (self.head + n) % self.cap
-            if self.arrival[i] <= tt:
-                last = n
-        if last < 0:
+        while n < self.size and self.arrival[(self.head + n) % self.cap] <= tt:
+            n += 1
+        if n == 0:
             return False
-        i = (self.head + last) % self.cap
+        i = (self.head + n - 1) % self.cap
         for j in range(self.width):
             self.out[j] = self.payload[i, j]
         self.out_seq = self.seq[i]
-        self.dropped += last
+        self.dropped += n - 1
         self.delivered += 1
-        self.head = (self.head + last + 1) % self.cap
-        self.size -= last + 1
+        self.head = (self.head + n) % self.cap
+        self.size -= n
         return True
 
     def py_push(self, int seq, double t, double delay, values):

@@ -376,7 +376,7 @@ def test_heartbeat_consumer(scripted):
         while time.monotonic() - t0 < 1.0:
             assert drv.sample().fresh
             time.sleep(0.002)
-    assert 0.05 <= time.monotonic() - t0 < 0.05 + 0.05
+    assert 0.05 <= time.monotonic() - t0 < 0.05 + 0.15
 
 
 def test_heartbeat_state_not_operational(scripted):

@@ -433,3 +433,29 @@ def test_run_servo(channel, master_factory):
         stop.set()
         t.join(5.0)
     assert not t.is_alive()
+
+
+def test_over_socketcand_hub():
+    """Master and node on separate socketcand client buses through the loopback hub, as two
+    processes would be."""
+    from virtual_servo.hub import CanHub
+
+    with CanHub() as hub:
+        host, port = hub.address
+        cfg = load_config({"drive": {
+            "kind": "canopen", "node_id": 7, "heartbeat_period_s": 0.05, "heartbeat_timeout_s": 0.3,
+            "bus": {"interface": "socketcand", "channel": "can0",
+                    "options": {"host": host, "port": port}}}})
+        nbus = can.Bus(interface="socketcand", channel="can0", host=host, port=port)
+        node = VirtualServoNode(nbus, 7, plant_from_config(cfg.plant, cfg.sample_time_s),
+                                cfg.sample_time_s, 100.0, 1e6, heartbeat_period_s=0.05)
+        drv = CanopenDrive.from_config(cfg)  # opens its own socketcand bus
+        try:
+            drv.enable()
+            fb = _run(drv, 200, 1.0)
+            assert fb.fresh and drv.stats["missed"] == 0
+            assert "socketcand:can0" in drv.where
+        finally:
+            drv.close()
+            node.close()
+            nbus.shutdown()

@@ -660,6 +660,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="override a config key")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("canopen").setLevel(logging.WARNING)  # one INFO line per SDO otherwise
     try:
         cfg = load_config(args.config, args.set)
     except ConfigError as exc:

@@ -118,6 +118,17 @@ class Drive(ABC):
         self._command(f)
         return f
 
+    def skip(self, cycles: int) -> None:
+        """Real-time overrun: ``cycles`` cycle boundaries passed without a sample.
+
+        A real drive keeps applying its last force meanwhile, by itself. The emulated plants
+        (direct backend, virtual servo) advance one period per cycle served, as the virtual
+        servo does per SYNC, so for them a missed cycle pauses the emulated world; the default
+        hook does nothing.
+        """
+        if cycles > 0 and self.enabled:
+            self._skip(cycles)
+
     def disable(self) -> None:
         """Force to zero and leave Operation Enabled; never raises for a drive already gone."""
         if not self.is_open:
@@ -172,6 +183,9 @@ class Drive(ABC):
     def _disable(self) -> None: ...
 
     def _close(self) -> None:
+        pass
+
+    def _skip(self, cycles: int) -> None:
         pass
 
     def _fault_reset(self) -> None:

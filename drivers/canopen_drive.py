@@ -189,6 +189,9 @@ class CanopenDrive(Drive):
             return
         if not msg.timestamp:
             msg.timestamp = time.time()
+        # one channel for the whole log: writers turn a channel *name* into a number (BLF packs
+        # it into 16 bits: "hil-12345678" would not fit)
+        msg.channel = None
         with self._log_lock:
             lg.on_message_received(msg)
 

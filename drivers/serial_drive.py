@@ -77,6 +77,9 @@ EMCY_TEXT = {
 ABORT_NOT_FOUND = (0x06020000, 0x06090011)
 #: wire length of a FEEDBACK frame (COBS adds exactly one byte, plus the 0x00)
 FEEDBACK_WIRE_LEN = 31 + 2
+#: shortest wire length of a PARAM_*_REPLY (15) and of HELLO_ACK (30)
+_MIN_REPLY_WIRE = 13 + 2
+_HELLO_ACK_WIRE = 28 + 2
 HELLO_RETRY_S = 0.1
 PARAM_ATTEMPTS = 3
 
@@ -160,6 +163,7 @@ class SerialDrive(Drive):
         self.identity: dict[str, int] = {}
         self.drive_protocol_version = 0
         self.max_torque_pm = 1000
+        self.last_emcy = 0
         self._ser = None
         self._dec = P.StreamDecoder()
         self._queue: deque = deque()
@@ -236,7 +240,7 @@ class SerialDrive(Drive):
         import serial
 
         ser = self._ser
-        short = remaining < self._read_timeout
+        short = remaining < self._read_timeout - 0.002  # the port timeout is within 2 ms
         try:
             if short:
                 ser.timeout = remaining
@@ -255,9 +259,16 @@ class SerialDrive(Drive):
             self._queue.extend(self._dec.feed(data))
         return data
 
-    def _receive(self, match, timeout: float):
+    def _waiting(self) -> int:
+        try:
+            return self._ser.in_waiting
+        except Exception:  # noqa: BLE001 - the read that follows reports a dead port
+            return 0
+
+    def _receive(self, match, timeout: float, min_wire: int = 1):
         """Read until ``match(msg)`` is true for a received message (returned) or ``timeout``
-        [s] passes (None). Other messages go to :meth:`_other`."""
+        [s] passes (None). Other messages go to :meth:`_other`. ``min_wire``: the shortest wire
+        length of the awaited frame (a read of that many bytes cannot block past it)."""
         deadline = time.monotonic() + timeout
         q = self._queue
         while True:
@@ -269,7 +280,7 @@ class SerialDrive(Drive):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
-            self._read(max(1, self._ser.in_waiting) if self._ser.in_waiting else 1, remaining)
+            self._read(max(min_wire - self._dec.pending, self._waiting(), 1), remaining)
 
     def _other(self, seq: int, msg) -> None:
         """A message nobody waits for: heartbeat, EMCY, stale FEEDBACK or reply."""
@@ -283,10 +294,14 @@ class SerialDrive(Drive):
                                  f"0x{msg.nmt_state:02X})")
         elif t is P.Emcy:
             self.stats["emcy"] += 1
-            if msg.error_code != 0:
+            self.last_emcy = msg.error_code
+            if msg.error_code == 0:
+                log.info("%s: EMCY error reset", self.where)
+            elif self._cyclic:
                 raise DriveFault(f"{self.where}: EMCY {emcy_text(msg.error_code)}, error register "
                                  f"0x{msg.error_register:02X}", msg.error_code)
-            log.info("%s: EMCY error reset", self.where)
+            else:  # set-up: the statusword (FAULT) is what enable() acts on
+                log.warning("%s: EMCY %s", self.where, emcy_text(msg.error_code))
         elif t is P.Feedback:
             self.stats["late_feedback"] += 1
         else:
@@ -309,7 +324,7 @@ class SerialDrive(Drive):
                 self.stats["param_retries"] += 1
             self._send_msg(request)
             reply = self._receive(lambda m: type(m) is reply_type and m.index == idx
-                                  and m.subindex == sub, per_try)
+                                  and m.subindex == sub, per_try, _MIN_REPLY_WIRE)
             if reply is not None:
                 return reply
         self._dead = True
@@ -381,7 +396,8 @@ class SerialDrive(Drive):
             self._seq = 0
             hello_seq = self._send_msg(P.Hello(P.PROTOCOL_VERSION, self.master_name))
             tries += 1
-            ack = self._receive(lambda m: type(m) is P.HelloAck, min(HELLO_RETRY_S, remaining))
+            ack = self._receive(lambda m: type(m) is P.HelloAck, min(HELLO_RETRY_S, remaining),
+                                _HELLO_ACK_WIRE)
         self._last_cmd_seq = hello_seq
         self.drive_protocol_version = ack.protocol_version
         major, minor = ack.protocol_version >> 8, ack.protocol_version & 0xFF
@@ -427,13 +443,13 @@ class SerialDrive(Drive):
         data += encode_sync(n, self._next_seq())
         self._write(data)
         return self._receive(lambda m: type(m) is P.Feedback and m.cycle_counter == n,
-                             self.feedback_timeout_s)
+                             self.feedback_timeout_s, FEEDBACK_WIRE_LEN)
 
     def _enable(self) -> None:
         self._cyclic = False
         self._pending = b""
         t_end = time.monotonic() + self.enable_timeout_s
-        cw = Cw.DISABLE_VOLTAGE if self._dead else None
+        cw = None
         prev: State | None = None
         last_cw = -1
         reset_tried = False
@@ -444,7 +460,7 @@ class SerialDrive(Drive):
                 self._cycle = (n + 1) & 0xFFFFFFFF
                 self._write(encode_sync(n, self._next_seq()))
                 fb = self._receive(lambda m, n=n: type(m) is P.Feedback and m.cycle_counter == n,
-                                   self.feedback_timeout_s)
+                                   self.feedback_timeout_s, FEEDBACK_WIRE_LEN)
                 cw = -1
             else:
                 fb = self._exchange(cw)
@@ -473,7 +489,7 @@ class SerialDrive(Drive):
                 if reset_tried:
                     raise DriveFault(f"{self.where}: drive stays in FAULT after a fault reset, "
                                      f"error {emcy_text(fb.error_code)}", fb.error_code)
-                if last_cw & Cw.FAULT_RESET:
+                if last_cw >= 0 and last_cw & Cw.FAULT_RESET:
                     reset_tried = True
                     cw = Cw.DISABLE_VOLTAGE
                 elif last_cw == Cw.DISABLE_VOLTAGE:
@@ -490,7 +506,6 @@ class SerialDrive(Drive):
         self._first_fb = self._convert(fb, True)
         self._pending = b""
         self._cyclic = True
-        self._last_hb = max(self._last_hb, time.monotonic() - self.heartbeat_period_s)
 
     def _convert(self, m, fresh: bool) -> Feedback:
         cpm = self.counts_per_m

@@ -208,6 +208,7 @@ class Session:
                     missed = clock.wait()
                     if missed:
                         core.skip(missed)
+                        drive.skip(missed)
                         if core.k >= n:
                             break
                     lateness = clock.last_lateness_s
@@ -311,6 +312,8 @@ class _Progress:
         self.t0 = time.monotonic()
         self.shown = False
         self.last = 0.0
+        self.last_line = 0.0
+        self.tty = sys.stderr.isatty()
 
     def update(self, k: int, core, recorder, clock) -> None:
         if not self.enabled:
@@ -326,15 +329,20 @@ class _Progress:
         err = rec[3] - rec[1]
         extra = ""
         if isinstance(clock, RealtimeClock):
-            s = clock.summary()
-            p99 = s.get("lateness_p99_s") or math.nan
+            recent = clock.lateness_s[-2000:]
+            p99 = float(np.percentile(recent, 99)) if recent.size else math.nan
             extra = f" late p99 {p99 * 1e6:6.0f}us missed {clock.missed_cycles}"
-        sys.stderr.write(f"\r[{bar:<30}] {k * self.ts:7.2f}s rtt_est {rtt * 1e3:6.1f}ms "
-                         f"err {err * 1e3:+7.3f}mm{extra}")
+        line = (f"[{bar:<30}] {k * self.ts:7.2f}s rtt_est {rtt * 1e3:6.1f}ms "
+                f"err {err * 1e3:+7.3f}mm{extra}")
+        if self.tty:
+            sys.stderr.write("\r" + line)
+        elif now - self.last_line >= 1.0:
+            sys.stderr.write(line + "\n")
+            self.last_line = now
         sys.stderr.flush()
         self.shown = True
 
     def close(self) -> None:
-        if self.shown:
+        if self.shown and self.tty:
             sys.stderr.write("\n")
             sys.stderr.flush()

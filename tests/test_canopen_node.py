@@ -56,8 +56,10 @@ def make_cfg(channel: str, **drive) -> object:
     plant = drive.pop("plant", {})
     safety = drive.pop("safety", {})
     ts = drive.pop("sample_time_s", 0.001)
+    # lockstep-style: wait generously for feedback (a loaded 2-core VM can stall 50 ms)
     d = {"kind": "canopen", "bus": {"interface": "virtual", "channel": channel},
-         "heartbeat_period_s": 0.05, "heartbeat_timeout_s": 0.2, "sdo_timeout_s": 0.2}
+         "heartbeat_period_s": 0.05, "heartbeat_timeout_s": 0.3, "sdo_timeout_s": 0.3,
+         "feedback_timeout_s": 0.5}
     d.update(drive)
     return load_config({"sample_time_s": ts, "drive": d, "plant": plant, "safety": safety})
 
@@ -299,11 +301,11 @@ def test_overload_fault(channel, servo_factory, master_factory):
 
 def test_sync_watchdog_faults_the_drive(channel, servo_factory, master_factory):
     cfg = make_cfg(channel)
-    servo = servo_factory(cfg, sync_lost_periods=10, sync_lost_min_s=0.03)
+    servo = servo_factory(cfg, sync_lost_periods=10, sync_lost_min_s=0.15)
     drv = master_factory(cfg)
     drv.enable()
     _run(drv, 5)
-    time.sleep(0.15)  # the master stops sending SYNC
+    time.sleep(0.45)  # the master stops sending SYNC
     assert servo.node.state is State.FAULT
     assert servo.node.error_code == L.EC_SYNC_LOST
     with pytest.raises(DriveFault) as err:
@@ -312,7 +314,7 @@ def test_sync_watchdog_faults_the_drive(channel, servo_factory, master_factory):
 
 
 def test_heartbeat_lost(channel, servo_factory, master_factory):
-    cfg = make_cfg(channel)  # heartbeat 50 ms, consumer timeout 0.2 s
+    cfg = make_cfg(channel)  # heartbeat 50 ms, consumer timeout 0.3 s
     servo = servo_factory(cfg)
     drv = master_factory(cfg)
     drv.enable()
@@ -324,7 +326,7 @@ def test_heartbeat_lost(channel, servo_factory, master_factory):
             assert drv.sample().fresh  # PDOs still flow: only the heartbeat is missing
             drv.command(0.0)
             time.sleep(0.001)
-    assert time.monotonic() - t0 < 0.2 + 0.05 + 0.1
+    assert time.monotonic() - t0 < 0.3 + 0.05 + 0.15
 
 
 def test_node_gone(channel, servo_factory, master_factory):
@@ -343,7 +345,7 @@ def test_node_gone(channel, servo_factory, master_factory):
             assert not fb.fresh and fb.position_m == last  # last values, flagged stale
             stale += 1
     assert stale > 3
-    assert time.monotonic() - t0 < 0.2 + 0.05 + 0.1
+    assert time.monotonic() - t0 < 0.3 + 0.05 + 0.15
     t1 = time.monotonic()
     drv.close()  # the drive is gone: no SDO waits
     assert time.monotonic() - t1 < 0.1
@@ -384,6 +386,7 @@ def test_sdo_writes_remap_tpdo3_off(channel, servo_factory, master_factory):
 
 @pytest.mark.parametrize("suffix", [".asc", ".blf", ".log"])
 def test_can_log(channel, servo_factory, master_factory, tmp_path, suffix):
+    channel = channel + "-12345678"  # a channel name ending in a big number (BLF: 16-bit channel)
     cfg = make_cfg(channel)
     servo_factory(cfg)
     path = tmp_path / f"run{suffix}"
@@ -444,6 +447,7 @@ def test_over_socketcand_hub():
         host, port = hub.address
         cfg = load_config({"drive": {
             "kind": "canopen", "node_id": 7, "heartbeat_period_s": 0.05, "heartbeat_timeout_s": 0.3,
+            "feedback_timeout_s": 0.5,
             "bus": {"interface": "socketcand", "channel": "can0",
                     "options": {"host": host, "port": port}}}})
         nbus = can.Bus(interface="socketcand", channel="can0", host=host, port=port)

@@ -293,7 +293,8 @@ def test_yaml_syntax_error_names_line(write_file):
     e = err(path)
     msg = str(e)
     assert str(path) in msg and "invalid YAML" in msg
-    assert f"{path}:5:" in msg or f"{path}:4:" in msg, msg
+    # the bracket opened on line 3 is still open where line 4's ':' appears
+    assert f"{path}:4:" in msg, msg
 
 
 def test_duplicate_key_is_an_error(write_file):
@@ -408,7 +409,8 @@ def test_set_creates_missing_sections(write_file):
 
 
 def test_set_mapping_value(scenario):
-    cfg = load_config(scenario(2), ["link.round_trip={kind: sine, offset_s: 0.2, amplitude_s: 0.05}"])
+    cfg = load_config(scenario(2),
+                      ["link.round_trip={kind: sine, offset_s: 0.2, amplitude_s: 0.05}"])
     assert cfg.link.round_trip.kind == "sine" and cfg.link.round_trip.delay_s == 0.1
 
 

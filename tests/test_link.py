@@ -149,9 +149,19 @@ def test_seeded_jitter_and_loss_are_deterministic(jitter, loss):
 def test_overflow_drops_oldest():
     line = DelayLine(4, 2)
     for k in range(6):
-        line.py_push(k, 0.0, 1.0, [k, 0])
+        line.py_push(k, k * TS, 1.0, [k, 0])
     assert line.overflow == 2 and line.in_flight == 4
-    assert line.py_receive(1.0) and line.out_seq == 5
+    assert line.py_receive(1.0 + 6 * TS) and line.out_seq == 5
+    assert line.dropped == 3
+
+
+def test_packets_overtaken_in_flight_are_never_delivered():
+    line = DelayLine(16, 2)
+    line.py_push(0, 0.0, 0.5, [0, 0])
+    line.py_push(1, 0.001, 0.1, [1, 0])  # overtakes packet 0
+    assert line.py_receive(0.2) and line.out_seq == 1
+    assert not line.py_receive(0.6)  # packet 0 arrives later but is older: dropped
+    assert line.out_seq == 1 and line.dropped == 1 and line.in_flight == 0
 
 
 # --------------------------------------------------------------------------------------------

@@ -115,7 +115,7 @@ class VirtualServoNode:
 
     def __init__(self, bus: can.BusABC, node_id: int, plant, sample_time_s: float,
                  rated_force_N: float, counts_per_m: float, *, heartbeat_period_s: float = 0.1,
-                 sync_lost_periods: int = 100, sync_lost_min_s: float = 0.2,
+                 sync_lost_periods: int = 100, sync_lost_min_s: float = 0.5,
                  overload_time_s: float = 0.0, eds: str | Path | None = None) -> None:
         if not 1 <= node_id <= 127:
             raise ValueError(f"node_id must be 1..127, got {node_id}")

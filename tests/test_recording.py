@@ -1,0 +1,204 @@
+"""Recordings: samples.csv / diagnostics.csv / run.json written by the Recorder and a Session."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from drivers.base import DriveTimeout
+from drivers.direct import DirectDrive
+from hil._cycle import ALL_COLUMNS, COLUMNS, EXTRA_COLUMNS
+from hil.config import load_config
+from hil.recorder import Recorder, read_samples, sanitize, write_json_atomic
+from hil.session import RECORD_ROWS, Session
+
+HEADER = ("t,x_ref,v_ref,x,v,x_fb,x_pred,u,u_f,y_f,d_cdob,rtt_true,rtt_est,est_r,f_applied,"
+          "f_dis,f_ext,f_ext_est")
+
+
+def strict_json(path):
+    def no_constant(name):
+        raise AssertionError(f"non-strict JSON constant {name} in {path}")
+
+    return json.loads(path.read_text(encoding="utf-8"), parse_constant=no_constant)
+
+
+def _rec(n, seed=0):
+    rng = np.random.default_rng(seed)
+    shape = (n, len(ALL_COLUMNS))
+    rec = rng.normal(0, 1, shape) * 10.0 ** rng.integers(-7, 3, shape)
+    rec[:, 0] = np.arange(n) * 1e-3
+    rec[::7, 11] = np.nan  # missing values are empty fields
+    return rec
+
+
+def test_recorder_round_trip(tmp_path):
+    rec = _rec(300)
+    r = Recorder(tmp_path)
+    r.open({"name": "unit", "x": math.nan})
+    meta = strict_json(tmp_path / "run.json")
+    assert meta["outcome"] == "running" and meta["x"] is None
+    r.append(rec, 0, 120)
+    r.append(rec, 120, 300)
+    r.close({"name": "unit", "outcome": "completed", "bad": [math.inf, 1.0]})
+    assert (tmp_path / "samples.csv").read_text().split("\n")[0] == HEADER
+    cols, meta, truncated = read_samples(tmp_path)
+    assert not truncated and meta["outcome"] == "completed" and meta["bad"] == [None, 1.0]
+    for j, name in enumerate(ALL_COLUMNS):
+        got, want = cols[name], rec[:, j]
+        assert np.array_equal(np.isnan(got), np.isnan(want)), name
+        ok = ~np.isnan(want)
+        assert np.allclose(got[ok], want[ok], rtol=5e-9, atol=0), name  # 9 significant digits
+    kept = r.columns()
+    assert np.array_equal(kept["x"], rec[:, ALL_COLUMNS.index("x")])
+    diag_header = (tmp_path / "diagnostics.csv").read_text().split("\n")[0]
+    assert diag_header == ",".join(("t",) + EXTRA_COLUMNS)
+
+
+def test_recorder_ring_buffer_wraps(tmp_path):
+    rec = _rec(64)
+    r = Recorder(tmp_path)
+    r.open({})
+    # cycles 50..140 of a 64-row ring: rows 50..63, 0..63, 0..12
+    r.append(rec, 50, 141)
+    r.close({"outcome": "completed"})
+    cols, _, _ = read_samples(tmp_path)
+    rows = np.arange(50, 141) % 64
+    assert np.allclose(cols["t"], rec[rows, 0], rtol=5e-9)
+
+
+def test_recorder_without_directory_keeps_columns():
+    r = Recorder(None)
+    r.open({})
+    r.append(_rec(10), 0, 10)
+    r.close({})
+    assert r.columns()["t"].size == 10
+
+
+def test_sanitize_and_atomic_json(tmp_path):
+    data = {"a": math.nan, "b": {"c": [1.0, -math.inf, (2.0, math.nan)]}, "d": "x"}
+    assert sanitize(data) == {"a": None, "b": {"c": [1.0, None, [2.0, None]]}, "d": "x"}
+    write_json_atomic(tmp_path / "run.json",
+                      sanitize(data) | {"n": np.int64(3), "f": np.float64(0.5)})
+    got = strict_json(tmp_path / "run.json")
+    assert got["n"] == 3 and got["f"] == 0.5
+    assert not list(tmp_path.glob("*.tmp"))
+    with pytest.raises(ValueError):
+        write_json_atomic(tmp_path / "x.json", {"a": math.nan})
+
+
+def _complete_recording(tmp_path, scenario, n=2, extra=()):
+    cfg = load_config(scenario(n), ["duration_s=0.3", *extra])
+    res = Session(cfg, out_dir=tmp_path).run()
+    return cfg, res
+
+
+@pytest.mark.parametrize("how", ["running", "no_json", "cut_line"])
+def test_truncated_recording_detected(tmp_path, scenario, how):
+    _complete_recording(tmp_path, scenario)
+    cols, meta, truncated = read_samples(tmp_path)
+    assert not truncated and cols["t"].size == 300
+    samples = tmp_path / "samples.csv"
+    if how == "running":
+        meta["outcome"] = "running"
+        (tmp_path / "run.json").write_text(json.dumps(meta))
+        rows = 300
+    elif how == "no_json":
+        (tmp_path / "run.json").unlink()
+        rows = 300
+    else:
+        text = samples.read_text()
+        samples.write_text(text[: len(text) - 25])  # cut mid-line
+        rows = 299
+    cols, _, truncated = read_samples(tmp_path)
+    assert truncated
+    assert cols["t"].size == rows and np.all(np.isfinite(cols["t"]))
+    assert np.allclose(cols["t"], np.arange(rows) * 1e-3, atol=1e-12)
+
+
+def test_session_recording_contents(tmp_path, scenario):
+    cfg, res = _complete_recording(tmp_path, scenario)
+    assert res.outcome == "completed" and res.exit_code == 0
+    lines = (tmp_path / "samples.csv").read_text().splitlines()
+    assert lines[0] == HEADER and len(lines) == 301
+    cols, meta, truncated = read_samples(tmp_path)
+    assert not truncated
+    meta = strict_json(tmp_path / "run.json")
+    assert meta["outcome"] == "completed" and meta["stop_reason"] == ""
+    assert meta["cycles"] == 300 and meta["sample_time_s"] == 0.001
+    assert meta["config"]["controller"]["kind"] == "smith"
+    assert meta["columns"] == list(ALL_COLUMNS)
+    assert meta["versions"]["numpy"] == np.__version__
+    assert np.allclose(cols["t"], np.arange(300) * 1e-3, atol=1e-12)
+    # x_ref is the configured sine; the first echo arrives after the 0.2 s round trip
+    assert np.allclose(cols["x_ref"], 0.01 * np.sin(np.pi * cols["t"]), atol=1e-10)
+    rtt = cols["rtt_true"]
+    assert np.isnan(rtt[:200]).all()
+    assert np.allclose(rtt[201:], 0.2, atol=1e-12)
+    assert res.columns["x"].size == 300
+
+
+def test_session_longer_than_record_buffer(tmp_path, scenario):
+    # more cycles than the in-memory ring (RECORD_ROWS): every row reaches the disk once, in order
+    n = RECORD_ROWS + 2500
+    cfg = load_config(scenario(4), [f"duration_s={n * 1e-3}", "recording.flush_interval_s=1.0"])
+    res = Session(cfg, out_dir=tmp_path).run()
+    assert res.outcome == "completed" and res.summary["cycles"] == n
+    cols, _, truncated = read_samples(tmp_path)
+    assert not truncated and cols["t"].size == n
+    assert np.allclose(np.diff(cols["t"]), 1e-3, atol=1e-9)
+    assert np.allclose(cols["x"], res.columns["x"], rtol=5e-9, atol=1e-15)
+
+
+def test_safety_stop_recording(tmp_path, scenario):
+    cfg = load_config(scenario(1), ["duration_s=2"])
+    res = Session(cfg, out_dir=tmp_path).run()
+    assert res.outcome == "safety_stop" and res.exit_code == 3
+    assert res.stop_reason.startswith("soft_position_limit")
+    meta = strict_json(tmp_path / "run.json")
+    cols, _, truncated = read_samples(tmp_path)
+    assert not truncated
+    assert cols["t"].size == meta["cycles"] < 2000
+    assert abs(cols["x"][-1]) > 0.05  # the row that tripped the limit is recorded
+    assert cols["f_applied"][-1] == 0.0  # and its force was set to zero
+
+
+class _DyingDrive(DirectDrive):
+    """Direct drive that stops answering after ``after`` samples."""
+
+    def __init__(self, *a, after, **kw):
+        super().__init__(*a, **kw)
+        self.after = after
+
+    def _sample(self):
+        if self.cycles >= self.after:
+            raise DriveTimeout("no feedback")
+        return super()._sample()
+
+
+def test_drive_error_ends_run_safely(tmp_path, scenario):
+    cfg = load_config(scenario(2), ["duration_s=1"])
+    base = DirectDrive.from_config(cfg)
+    drive = _DyingDrive(base.plant, cfg.sample_time_s, cfg.safety.force_limit_N, after=123)
+    res = Session(cfg, out_dir=tmp_path, drive=drive).run()
+    assert res.outcome == "safety_stop" and res.stop_reason.startswith("drive_timeout")
+    assert not drive.enabled and not drive.is_open
+    cols, meta, truncated = read_samples(tmp_path)
+    assert not truncated and meta["outcome"] == "safety_stop"
+    assert cols["t"].size == 123
+
+
+def test_deterministic_runs(scenario):
+    cfg = load_config(scenario(4), ["duration_s=1", "link.jitter_s=0.002",
+                                    "link.loss_probability=0.05", "plant.force_noise_N=0.1",
+                                    "seed=5"])
+    a = Session(cfg).run().columns
+    b = Session(cfg).run().columns
+    assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+    c = Session(load_config(scenario(4), ["duration_s=1", "link.jitter_s=0.002",
+                                          "plant.force_noise_N=0.1", "seed=6"])).run().columns
+    assert not np.array_equal(a["x"], c["x"])
+
+
+def test_columns_constant():
+    assert ",".join(COLUMNS) == HEADER

@@ -1,0 +1,790 @@
+"""The virtual servo on a serial byte stream: the drive end of ``docs/serial-protocol.md``.
+
+The same plant (:func:`virtual_servo.plant.plant_from_config`) and the same CiA 402 state machine
+(:class:`drivers.cia402.Cia402StateMachine`) as the CANopen node, behind the serial protocol.
+
+Transport, chosen by ``drive.port`` of the drive YAML (the servo reads it as a *listening spec*):
+
+* ``pty``: a new pseudo-terminal (``os.openpty``, both ends raw); the servo prints
+  ``servo pty /dev/pts/N`` (flushed) and a master opens that path
+  (``--set drive.port=/dev/pts/N``). The servo keeps the slave end open too, so a master may
+  close and reopen it.
+* ``socket://127.0.0.1:PORT``: listen on that loopback address (PORT 0: a free port), accept one
+  master at a time; prints ``servo listening on 127.0.0.1:PORT``. A master opens the same URL
+  with the port printed (``socket://127.0.0.1:PORT``). Only loopback hosts are accepted.
+
+Cycle (one thread, ``select`` on the stream): CYCLE_COMMAND is latched; on SYNC(n) the servo
+
+1. applies the latched command if one came since the previous SYNC (the last one wins):
+   controlword to the state machine, mode (0 or 10), target and offset [per mille of 0x6076];
+2. advances the plant exactly one period with force = clamp(target + offset, +-0x6072) per
+   mille of the rated force when the drive is in OPERATION ENABLED and mode 10, except on the SYNC
+   that entered OPERATION ENABLED, which only samples (the contract of :mod:`drivers.base`);
+3. samples and sends FEEDBACK(n): position [counts] = measured position x counts_per_m,
+   velocity [counts/s], force actual [per mille], statusword, mode display, error code, the
+   ``seq`` of the command in effect (HELLO's before any), contact force [mN] (ground truth).
+
+Timing note: a command latched before SYNC(n) drives the period that ends at SYNC(n), exactly as
+the CANopen node and the direct backend do (the plant is integrated lazily when the boundary
+comes), so the three backends give the same trajectories. A real drive, applying the command from
+SYNC(n) on, adds one cycle to this (docs/serial-protocol.md §3.3).
+
+Outside OPERATION ENABLED the holding brake holds the motor: the plant does not advance, its
+velocity and motor force are zero. (Unlike the CANopen node, whose motor drifts under the magnet
+bias when disabled: over serial the state machine is walked with SYNCs, and the brake keeps those
+cycles from moving the motor before the session starts.)
+
+Session and NMT: HELLO restarts the session (pre-operational, command back to controlword 0x0000
+= disable voltage, mode 0, target 0; tx ``seq`` restarts at 0) and is answered with HELLO_ACK even
+when the major version differs. The first SYNC after it makes the node operational; SYNC before
+any HELLO is ignored. HEARTBEAT every 0x1017 ms (boot-up once at start). SYNC watchdog: no SYNC
+for max(``sync_lost_periods`` x period, ``sync_lost_min_s``) while OPERATION ENABLED -> FAULT,
+EMCY 0x8130, pre-operational (the floor is generous: the host can pause 100+ ms). Faults send EMCY
+once; a fault reset (controlword bit 7 rising edge) sends EMCY 0x0000.
+
+Object dictionary (PARAM_READ / PARAM_WRITE, little-endian as SDO): 0x1001 error register u8 ro,
+0x1006 cycle period u32 us rw (must equal the plant's period, or 0), 0x1017 heartbeat u16 ms rw,
+0x1018:0..4 identity ro, 0x2001 contact force i32 mN ro, 0x603F error code u16 ro, 0x6040
+controlword u16 rw (acts at once), 0x6041 statusword u16 ro, 0x6060 mode i8 rw (0 or 10), 0x6061
+mode display i8 ro, 0x6064 position i32 ro, 0x606C velocity i32 ro, 0x6071 target i16 ro, 0x6072
+max torque u16 per mille rw, 0x6076 rated force u32 mN ro, 0x6077 force actual i16 ro, 0x60B2
+torque offset i16 ro, 0x6502 supported modes u32 ro (0x200: CST).
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import logging
+import math
+import os
+import select
+import signal
+import socket
+import struct
+import sys
+import threading
+import time
+import tty
+from binascii import crc_hqx
+from collections import deque
+from urllib.parse import urlsplit
+
+from drivers import serial_protocol as P
+from drivers.cia402 import Cia402StateMachine, Mode, State, supported_modes_bits
+
+log = logging.getLogger("virtual_servo.serial")
+
+#: identity 0x1018 (as the CANopen node's EDS)
+IDENTITY = {"vendor_id": 0x534D4854, "product_code": 0x00000402, "revision": 0x00010000,
+            "serial_number": 0x00000001}
+
+EC_SYNC_LOST = 0x8130
+EC_FORCED = 0xFF00
+ERR_REG_GENERIC = 0x01
+ERR_REG_CURRENT = 0x02
+ERR_REG_COMMUNICATION = 0x10
+ERR_REG_MANUFACTURER = 0x80
+
+ABORT_READ_ONLY = 0x06010002
+ABORT_NO_OBJECT = 0x06020000
+ABORT_LENGTH = 0x06070010
+ABORT_NO_SUBINDEX = 0x06090011
+ABORT_VALUE_RANGE = 0x06090030
+
+_S_FB = struct.Struct("<BBHIHbiihHHi")
+_CRC = struct.Struct("<H")
+_T_FB = int(P.MsgType.FEEDBACK)
+_V = P.WIRE_VERSION
+_I16 = (-0x8000, 0x7FFF)
+_I32 = (-0x80000000, 0x7FFFFFFF)
+_LOOPBACK = ("127.0.0.1", "localhost", "::1")
+_WRITE_STALL_S = 0.05
+
+
+def _clamp_int(x: float, lo_hi: tuple[int, int]) -> int:
+    if not math.isfinite(x):
+        return 0
+    v = int(round(x))
+    lo, hi = lo_hi
+    return lo if v < lo else (hi if v > hi else v)
+
+
+class _Abort(Exception):
+    def __init__(self, code: int) -> None:
+        super().__init__(f"0x{code:08X}")
+        self.code = code
+
+
+# -- transports ------------------------------------------------------------------------------
+class PtyTransport:
+    """A new pty pair; the servo talks on the master fd, a client opens :attr:`url` (the slave)."""
+
+    def __init__(self) -> None:
+        self._m, self._s = os.openpty()
+        tty.setraw(self._m)
+        tty.setraw(self._s)
+        fl = fcntl.fcntl(self._m, fcntl.F_GETFL)
+        fcntl.fcntl(self._m, fcntl.F_SETFL, fl | os.O_NONBLOCK)
+        self.url = os.ttyname(self._s)
+        self.on_connect = None
+        self.on_disconnect = None
+        self.tx_dropped = 0
+
+    @property
+    def banner(self) -> str:
+        return f"servo pty {self.url}"
+
+    def fds(self) -> list[int]:
+        return [self._m]
+
+    def read(self, fd: int) -> bytes:
+        try:
+            return os.read(self._m, 4096)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:  # EIO: no slave open (cannot happen while we hold it)
+            if exc.errno == errno.EIO:
+                time.sleep(0.01)
+                return b""
+            raise
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        deadline = None
+        while view:
+            try:
+                n = os.write(self._m, view)
+                view = view[n:]
+            except BlockingIOError:
+                now = time.monotonic()
+                if deadline is None:
+                    deadline = now + _WRITE_STALL_S
+                if now >= deadline:  # nobody reads the slave end: drop, never block the servo
+                    self.tx_dropped += len(view)
+                    return
+                select.select([], [self._m], [], deadline - now)
+            except OSError:
+                self.tx_dropped += len(view)
+                return
+
+    def close(self) -> None:
+        for fd in (self._m, self._s):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class TcpTransport:
+    """Listen on a loopback TCP port; one master at a time (others wait in the backlog)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+        if host not in _LOOPBACK:
+            raise ValueError(f"the virtual servo listens on loopback only, not {host!r}")
+        fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._srv = socket.socket(fam, socket.SOCK_STREAM)
+        self._srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._srv.bind((host, port))
+        self._srv.listen(1)
+        self._srv.setblocking(False)
+        self.host, self.port = self._srv.getsockname()[:2]
+        self.url = f"socket://{self.host}:{self.port}"
+        self._cli: socket.socket | None = None
+        self.on_connect = None
+        self.on_disconnect = None
+        self.tx_dropped = 0
+        self.connections = 0
+
+    @property
+    def banner(self) -> str:
+        return f"servo listening on {self.host}:{self.port}"
+
+    @property
+    def connected(self) -> bool:
+        return self._cli is not None
+
+    def fds(self) -> list:
+        return [self._cli if self._cli is not None else self._srv]
+
+    def read(self, fd) -> bytes:
+        if fd is self._srv:
+            try:
+                cli, addr = self._srv.accept()
+            except (BlockingIOError, InterruptedError):
+                return b""
+            cli.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            cli.settimeout(_WRITE_STALL_S)
+            self._cli = cli
+            self.connections += 1
+            log.info("serial servo: master connected from %s:%s", *addr[:2])
+            if self.on_connect is not None:
+                self.on_connect()
+            return b""
+        try:
+            data = self._cli.recv(4096)
+        except (BlockingIOError, socket.timeout, InterruptedError):
+            return b""
+        except OSError:
+            data = b""
+        if not data:
+            self._drop()
+        return data
+
+    def _drop(self) -> None:
+        cli, self._cli = self._cli, None
+        if cli is not None:
+            cli.close()
+            log.info("serial servo: master disconnected")
+            if self.on_disconnect is not None:
+                self.on_disconnect()
+
+    def write(self, data: bytes) -> None:
+        cli = self._cli
+        if cli is None:
+            self.tx_dropped += len(data)
+            return
+        try:
+            cli.sendall(data)
+        except socket.timeout:
+            self.tx_dropped += len(data)
+        except OSError:
+            self.tx_dropped += len(data)
+            self._drop()
+
+    def close(self) -> None:
+        if self._cli is not None:
+            self._cli.close()
+            self._cli = None
+        self._srv.close()
+
+
+def transport_from_spec(spec: str):
+    """``pty`` -> :class:`PtyTransport`; ``socket://HOST:PORT`` -> :class:`TcpTransport`."""
+    s = str(spec).strip()
+    if s.lower() == "pty":
+        return PtyTransport()
+    if s.startswith("socket://"):
+        u = urlsplit(s)
+        if u.hostname is None or u.port is None:
+            raise ValueError(f"drive.port {spec!r}: expected socket://127.0.0.1:PORT")
+        return TcpTransport(u.hostname, u.port)
+    raise ValueError(f"drive.port {spec!r}: the virtual servo needs 'pty' (make a pty and print "
+                     f"its path) or 'socket://127.0.0.1:PORT' (listen there, 0 = a free port)")
+
+
+# -- the servo -------------------------------------------------------------------------------
+class SerialServo:
+    """A CiA 402 CST drive around a :class:`virtual_servo.Plant`, on a serial transport.
+
+    transport: :class:`PtyTransport` or :class:`TcpTransport` (closed by :meth:`close`); plant:
+    advanced one ``sample_time_s`` [s] per SYNC; rated_force_N: 0x6076, the per mille base [N];
+    counts_per_m: encoder scaling [counts/m]; heartbeat_period_s: initial 0x1017 [s] (0 = off);
+    sync_lost_periods, sync_lost_min_s: the SYNC watchdog (0 periods = off);
+    max_torque_pm: initial 0x6072 [per mille]; protocol_version: what HELLO_ACK reports.
+
+    Run it with :meth:`start` (a thread) or :meth:`run` (the calling thread); :attr:`url` is what
+    a master opens. Test hooks: :attr:`silent` (send nothing at all), :attr:`feedback_muted`
+    (no FEEDBACK), :attr:`heartbeat_enabled`, :meth:`inject_fault`, :meth:`inject_bytes`.
+    """
+
+    def __init__(self, transport, plant, sample_time_s: float, rated_force_N: float,
+                 counts_per_m: float, *, heartbeat_period_s: float = 0.1,
+                 sync_lost_periods: int = 100, sync_lost_min_s: float = 0.5,
+                 max_torque_pm: int = 1000, identity: dict | None = None,
+                 protocol_version: int = P.PROTOCOL_VERSION) -> None:
+        if not sample_time_s > 0 or not rated_force_N > 0 or not counts_per_m > 0:
+            raise ValueError("sample_time_s, rated_force_N and counts_per_m must be > 0")
+        self.transport = transport
+        self.plant = plant
+        self.sample_time_s = float(sample_time_s)
+        self.rated_force_N = float(rated_force_N)
+        self.counts_per_m = float(counts_per_m)
+        self.sync_lost_periods = int(sync_lost_periods)
+        self.sync_lost_min_s = float(sync_lost_min_s)
+        self.identity = dict(IDENTITY, **(identity or {}))
+        self.protocol_version = int(protocol_version)
+        self.silent = False
+        self.feedback_muted = False
+        self.heartbeat_enabled = True
+        self._period_us = int(round(self.sample_time_s * 1e6))
+        self._hb_ms = int(round(heartbeat_period_s * 1000.0))
+        self._max_torque = int(max_torque_pm)
+        self._sm = Cia402StateMachine()
+        self._sm.initialised()
+        self._mode = 0
+        self._target = 0
+        self._offset = 0
+        self._echo = 0
+        self._pending = None
+        self._first = True
+        self._session = False
+        self._nmt = P.NmtState.BOOT_UP
+        self._seq = 0
+        self._dec = P.StreamDecoder()
+        now = time.monotonic()
+        self._last_sync = now
+        self._oe_since = now
+        self._next_hb = now
+        self._garbage: deque = deque()
+        self._inbox: deque = deque()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self.exception: BaseException | None = None
+        #: counters: hellos, syncs, steps, commands, feedback, heartbeats, emcy, params, ...
+        self.stats = dict.fromkeys((
+            "hellos", "syncs", "steps", "commands", "feedback", "heartbeats", "emcy", "params",
+            "sync_without_session", "bad_mode", "unexpected_frames", "suppressed_frames"), 0)
+        self._od = self._build_od()
+        transport.on_connect = self._on_connect
+        transport.on_disconnect = self._on_disconnect
+        self._boot()
+
+    @classmethod
+    def from_config(cls, cfg, transport=None, **kwargs) -> "SerialServo":
+        """For a :class:`hil.config.RunConfig`; the transport from ``drive.port`` unless given."""
+        from virtual_servo.plant import plant_from_config
+
+        d = cfg.drive
+        tr = transport if transport is not None else transport_from_spec(d.port)
+        try:
+            plant = plant_from_config(cfg.plant, cfg.sample_time_s, cfg.seed)
+            kwargs.setdefault("heartbeat_period_s", d.heartbeat_period_s)
+            return cls(tr, plant, cfg.sample_time_s, d.rated_force_N, d.counts_per_m, **kwargs)
+        except BaseException:
+            if transport is None:
+                tr.close()
+            raise
+
+    # -- public ----------------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        """What a master opens: the pty slave path or ``socket://HOST:PORT``."""
+        return self.transport.url
+
+    @property
+    def banner(self) -> str:
+        return self.transport.banner
+
+    @property
+    def state(self) -> State:
+        return self._sm.state
+
+    @property
+    def statusword(self) -> int:
+        return self._sm.statusword
+
+    @property
+    def error_code(self) -> int:
+        return self._sm.error_code
+
+    @property
+    def nmt_state(self) -> int:
+        return self._nmt
+
+    @property
+    def mode(self) -> int:
+        return self._mode
+
+    def link_stats(self) -> dict:
+        out = self._dec.counters()
+        out.update(self.stats)
+        out["tx_dropped_bytes"] = self.transport.tx_dropped
+        return out
+
+    def inject_fault(self, code: int = EC_FORCED) -> None:
+        """Force FAULT with error code ``code`` (EMCY sent), from any thread."""
+        self._call_soon(lambda: self._fault(code))
+
+    def inject_bytes(self, data: bytes) -> None:
+        """Write ``data`` raw into the stream just before the next FEEDBACK, from any thread."""
+        self._garbage.append(bytes(data))
+
+    def start(self) -> "SerialServo":
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._thread_main, name="serial-servo",
+                                            daemon=True)
+            self._thread.start()
+        return self
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        self.transport.close()
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def __enter__(self) -> "SerialServo":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- loop --------------------------------------------------------------------------------
+    def _thread_main(self) -> None:
+        try:
+            self.run(self._stop)
+        except BaseException as exc:  # reported by run_serial_servo / tests
+            self.exception = exc
+            log.exception("serial servo stopped by an error")
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    def _call_soon(self, fn) -> None:
+        self._inbox.append(fn)
+        self._wake()
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        """Serve until ``stop`` is set (default: :meth:`close`)."""
+        stop = stop if stop is not None else self._stop
+        tr = self.transport
+        wake = self._wake_r
+        sel = select.select
+        mono = time.monotonic
+        while not stop.is_set():
+            timeout = self._timers(mono())
+            fds = tr.fds()
+            fds.append(wake)
+            try:
+                ready, _, _ = sel(fds, [], [], timeout)
+            except InterruptedError:
+                continue
+            for fd in ready:
+                if fd is wake or fd == wake:
+                    try:
+                        os.read(wake, 4096)
+                    except BlockingIOError:
+                        pass
+                    while self._inbox:
+                        self._inbox.popleft()()
+                    continue
+                data = tr.read(fd)
+                if data:
+                    for seq, msg in self._dec.feed(data):
+                        self._dispatch(seq, msg)
+
+    def _timers(self, now: float) -> float:
+        """Heartbeat and SYNC watchdog; returns the select timeout [s]."""
+        wait = 0.05
+        hb_s = self._hb_ms / 1000.0
+        if hb_s > 0:
+            if now >= self._next_hb:
+                if self.heartbeat_enabled:
+                    self._send(P.Heartbeat(self._nmt, self._hb_ms))
+                    self.stats["heartbeats"] += 1
+                nxt = self._next_hb + hb_s
+                self._next_hb = nxt if nxt > now else now + hb_s
+            wait = min(wait, max(self._next_hb - now, 0.0005))
+        if (self._sm.state is State.OPERATION_ENABLED and self._nmt == P.NmtState.OPERATIONAL
+                and self.sync_lost_periods > 0):
+            limit = max(self.sync_lost_periods * self._period_us / 1e6, self.sync_lost_min_s)
+            if now - max(self._last_sync, self._oe_since) > limit:
+                log.warning("serial servo: no SYNC for %.3f s", now - self._last_sync)
+                self._fault(EC_SYNC_LOST)
+                self._nmt = P.NmtState.PRE_OPERATIONAL
+        return wait
+
+    # -- frames ------------------------------------------------------------------------------
+    def _send(self, msg) -> None:
+        self._tx(P.encode(msg, self._seq))
+        self._seq = (self._seq + 1) & 0xFFFF
+
+    def _tx(self, data: bytes) -> None:
+        if self.silent:
+            self.stats["suppressed_frames"] += 1
+            return
+        self.transport.write(data)
+
+    def _boot(self) -> None:
+        self._tx(b"\x00")
+        self._send(P.Heartbeat(P.NmtState.BOOT_UP, self._hb_ms))
+        self._nmt = P.NmtState.PRE_OPERATIONAL
+        self._next_hb = time.monotonic() + self._hb_ms / 1000.0
+
+    def _on_connect(self) -> None:
+        self._dec = P.StreamDecoder()
+        self._session = False
+        self._nmt = P.NmtState.PRE_OPERATIONAL
+        self._tx(b"\x00")
+
+    def _on_disconnect(self) -> None:
+        self._session = False
+        if self._nmt == P.NmtState.OPERATIONAL:
+            self._nmt = P.NmtState.PRE_OPERATIONAL
+
+    def _dispatch(self, seq: int, msg) -> None:
+        t = type(msg)
+        if t is P.Sync:
+            self._on_sync(msg.cycle_counter)
+        elif t is P.CycleCommand:
+            self._pending = (seq, msg)
+            self.stats["commands"] += 1
+        elif t is P.Hello:
+            self._on_hello(seq, msg)
+        elif t is P.ParamRead:
+            self.stats["params"] += 1
+            self._on_param_read(msg)
+        elif t is P.ParamWrite:
+            self.stats["params"] += 1
+            self._on_param_write(msg)
+        else:
+            self.stats["unexpected_frames"] += 1
+
+    def _on_hello(self, seq: int, msg: P.Hello) -> None:
+        self.stats["hellos"] += 1
+        self._session = True
+        self._nmt = P.NmtState.PRE_OPERATIONAL
+        self._pending = None
+        self._apply_controlword(0x0000)  # the session default: disable voltage
+        self._mode = 0
+        self._target = self._offset = 0
+        self._echo = seq
+        self._seq = 0
+        if msg.protocol_version >> 8 != P.PROTOCOL_VERSION >> 8:
+            log.warning("serial servo: master speaks protocol 0x%04X", msg.protocol_version)
+        i = self.identity
+        self._send(P.HelloAck(self.protocol_version, i["vendor_id"], i["product_code"],
+                              i["revision"], i["serial_number"],
+                              supported_modes_bits(Mode.CST)))
+        log.info("serial servo: HELLO from %r", msg.master_name)
+
+    def _on_sync(self, n: int) -> None:
+        if not self._session:
+            self.stats["sync_without_session"] += 1
+            return
+        self.stats["syncs"] += 1
+        self._last_sync = time.monotonic()
+        if self._nmt != P.NmtState.OPERATIONAL:
+            self._nmt = P.NmtState.OPERATIONAL
+        cmd = self._pending
+        if cmd is not None:
+            self._pending = None
+            seq, c = cmd
+            self._apply_controlword(c.controlword)
+            if c.mode_of_operation in (Mode.NO_MODE, Mode.CST):
+                self._mode = c.mode_of_operation
+            else:
+                self.stats["bad_mode"] += 1
+            self._target = c.target_force
+            self._offset = c.torque_offset
+            self._echo = seq
+        p = self.plant
+        running = self._sm.state is State.OPERATION_ENABLED and self._mode == Mode.CST
+        if running:
+            if self._first:
+                self._first = False
+            else:
+                pm = self._target + self._offset
+                lim = self._max_torque
+                pm = lim if pm > lim else (-lim if pm < -lim else pm)
+                p.step(pm * self.rated_force_N / 1000.0)
+                self.stats["steps"] += 1
+        self._send_feedback(n, running)
+
+    def _send_feedback(self, n: int, running: bool) -> None:
+        if self.feedback_muted:
+            self.stats["suppressed_frames"] += 1
+            return
+        p = self.plant
+        cpm = self.counts_per_m
+        sm = self._sm
+        seq = self._seq
+        self._seq = (seq + 1) & 0xFFFF
+        body = _S_FB.pack(
+            _V, _T_FB, seq, n & 0xFFFFFFFF, sm.statusword, self._mode,
+            _clamp_int(p.measured_position() * cpm, _I32), _clamp_int(p.v * cpm, _I32),
+            _clamp_int(p.applied_force * 1000.0 / self.rated_force_N, _I16) if running else 0,
+            sm.error_code, self._echo, _clamp_int(p.contact_force * 1000.0, _I32))
+        frame = P.cobs_encode(body + _CRC.pack(crc_hqx(body, 0xFFFF))) + b"\x00"
+        g = self._garbage
+        if g:
+            frame = b"".join(g.popleft() for _ in range(len(g))) + frame
+        self.stats["feedback"] += 1
+        self._tx(frame)
+
+    # -- drive -------------------------------------------------------------------------------
+    def _apply_controlword(self, cw: int) -> None:
+        sm = self._sm
+        before = sm.state
+        after = sm.apply_controlword(cw)
+        if after is before:
+            return
+        if after is State.OPERATION_ENABLED:
+            self._first = True
+            self._oe_since = time.monotonic()
+        elif before is State.OPERATION_ENABLED:
+            self._brake()
+        if before is State.FAULT:
+            self._send_emcy(0, 0)
+        log.debug("serial servo: %s -> %s (cw 0x%04X)", before.value, after.value, cw)
+
+    def _brake(self) -> None:
+        """Leaving OPERATION ENABLED: the holding brake stops and holds the motor."""
+        self.plant.v = 0.0
+        self.plant.applied_force = 0.0
+
+    def _fault(self, code: int) -> None:
+        sm = self._sm
+        if sm.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            return
+        was_oe = sm.state is State.OPERATION_ENABLED
+        sm.fault(code)
+        if was_oe:
+            self._brake()
+        log.warning("serial servo: fault 0x%04X", code)
+        self._send_emcy(code, self._error_register())
+
+    def _error_register(self) -> int:
+        code = self._sm.error_code
+        if self._sm.state is not State.FAULT or not code:
+            return 0
+        reg = ERR_REG_GENERIC
+        if code & 0xF000 == 0x2000:
+            reg |= ERR_REG_CURRENT
+        elif code & 0xFF00 == 0x8100:
+            reg |= ERR_REG_COMMUNICATION
+        elif code & 0xFF00 == 0xFF00:
+            reg |= ERR_REG_MANUFACTURER
+        return reg
+
+    def _send_emcy(self, code: int, register: int) -> None:
+        self.stats["emcy"] += 1
+        self._send(P.Emcy(code, register))
+
+    # -- object dictionary -------------------------------------------------------------------
+    def _build_od(self) -> dict:
+        """(index, sub) -> (struct format, getter, setter or None)."""
+        p = self.plant
+        cpm = self.counts_per_m
+        ident = self.identity
+
+        def set_period(v: int) -> None:
+            if v != 0 and abs(v - self.sample_time_s * 1e6) > 0.5:
+                raise _Abort(ABORT_VALUE_RANGE)  # the plant's period is fixed
+            self._period_us = v if v else int(round(self.sample_time_s * 1e6))
+
+        def set_hb(v: int) -> None:
+            self._hb_ms = v
+            self._next_hb = time.monotonic() + v / 1000.0
+
+        def set_mode(v: int) -> None:
+            if v not in (Mode.NO_MODE, Mode.CST):
+                raise _Abort(ABORT_VALUE_RANGE)
+            self._mode = v
+
+        def set_max(v: int) -> None:
+            if v > 0x7FFF:
+                raise _Abort(ABORT_VALUE_RANGE)
+            self._max_torque = v
+
+        def set_cw(v: int) -> None:
+            self._apply_controlword(v)
+
+        return {
+            (0x1001, 0): ("<B", self._error_register, None),
+            (0x1006, 0): ("<I", lambda: self._period_us, set_period),
+            (0x1017, 0): ("<H", lambda: self._hb_ms, set_hb),
+            (0x1018, 0): ("<B", lambda: 4, None),
+            (0x1018, 1): ("<I", lambda: ident["vendor_id"], None),
+            (0x1018, 2): ("<I", lambda: ident["product_code"], None),
+            (0x1018, 3): ("<I", lambda: ident["revision"], None),
+            (0x1018, 4): ("<I", lambda: ident["serial_number"], None),
+            (0x2001, 0): ("<i", lambda: _clamp_int(p.contact_force * 1000.0, _I32), None),
+            (0x603F, 0): ("<H", lambda: self._sm.error_code, None),
+            (0x6040, 0): ("<H", lambda: self._sm.controlword, set_cw),
+            (0x6041, 0): ("<H", lambda: self._sm.statusword, None),
+            (0x6060, 0): ("<b", lambda: self._mode, set_mode),
+            (0x6061, 0): ("<b", lambda: self._mode, None),
+            (0x6064, 0): ("<i", lambda: _clamp_int(p.measured_position() * cpm, _I32), None),
+            (0x606C, 0): ("<i", lambda: _clamp_int(p.v * cpm, _I32), None),
+            (0x6071, 0): ("<h", lambda: self._target, None),
+            (0x6072, 0): ("<H", lambda: self._max_torque, set_max),
+            (0x6076, 0): ("<I", lambda: int(round(self.rated_force_N * 1000.0)), None),
+            (0x6077, 0): ("<h", lambda: _clamp_int(p.applied_force * 1000.0 / self.rated_force_N,
+                                                   _I16), None),
+            (0x60B2, 0): ("<h", lambda: self._offset, None),
+            (0x6502, 0): ("<I", lambda: supported_modes_bits(Mode.CST), None),
+        }
+
+    def _lookup(self, index: int, sub: int):
+        entry = self._od.get((index, sub))
+        if entry is None:
+            if any(i == index for i, _ in self._od):
+                raise _Abort(ABORT_NO_SUBINDEX)
+            raise _Abort(ABORT_NO_OBJECT)
+        return entry
+
+    def _on_param_read(self, m: P.ParamRead) -> None:
+        try:
+            fmt, get, _ = self._lookup(m.index, m.subindex)
+            reply = P.ParamReadReply(m.index, m.subindex, 0, struct.pack(fmt, get()))
+        except _Abort as exc:
+            reply = P.ParamReadReply(m.index, m.subindex, exc.code)
+        self._send(reply)
+
+    def _on_param_write(self, m: P.ParamWrite) -> None:
+        code = 0
+        try:
+            fmt, _, setter = self._lookup(m.index, m.subindex)
+            if setter is None:
+                raise _Abort(ABORT_READ_ONLY)
+            if len(m.data) != struct.calcsize(fmt):
+                raise _Abort(ABORT_LENGTH)
+            setter(struct.unpack(fmt, m.data)[0])
+        except _Abort as exc:
+            code = exc.code
+        self._send(P.ParamWriteReply(m.index, m.subindex, code))
+
+
+# -- stand-alone servo ------------------------------------------------------------------------
+def run_serial_servo(cfg, *, ready_callback=None, stop_event: threading.Event | None = None,
+                     out=None) -> int:
+    """Run the virtual servo for ``cfg`` (a :class:`hil.config.RunConfig`) on the transport
+    ``drive.port`` names until ``stop_event`` is set (or SIGINT/SIGTERM when called from the
+    main thread without one). Prints one ready line to ``out`` (default stdout: ``servo pty
+    /dev/pts/N`` or ``servo listening on 127.0.0.1:PORT``) and calls ``ready_callback(servo)``.
+    Returns 0."""
+    stop = stop_event if stop_event is not None else threading.Event()
+    old_handlers = {}
+    if stop_event is None and threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(sig, lambda *_: stop.set())
+    servo = None
+    try:
+        servo = SerialServo.from_config(cfg)
+        servo.start()
+        stream = out or sys.stdout
+        print(servo.banner, file=stream, flush=True)
+        log.info("serial servo ready on %s (Ts %g ms, rated %g N)", servo.url,
+                 cfg.sample_time_s * 1e3, cfg.drive.rated_force_N)
+        if ready_callback is not None:
+            ready_callback(servo)
+        while not stop.wait(0.2):
+            if servo.exception is not None:
+                raise servo.exception
+            if servo._thread is not None and not servo._thread.is_alive():
+                break
+    finally:
+        if servo is not None:
+            servo.close()
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+    return 0
+
+
+__all__ = ["IDENTITY", "PtyTransport", "SerialServo", "TcpTransport", "run_serial_servo",
+           "transport_from_spec"]

@@ -81,6 +81,7 @@ class Drive(ABC):
         self.enabled = False
         self.cycles = 0
         self.last_feedback = Feedback()
+        self._armed = False  # enable() was attempted and no disable() has completed since
 
     # -- public API ---------------------------------------------------------------------
     def open(self) -> None:
@@ -93,6 +94,7 @@ class Drive(ABC):
     def enable(self) -> None:
         if not self.is_open:
             self.open()
+        self._armed = True
         self._enable()
         self.enabled = True
         self.cycles = 0
@@ -131,12 +133,13 @@ class Drive(ABC):
 
     def disable(self) -> None:
         """Force to zero and leave Operation Enabled; never raises for a drive already gone."""
-        if not self.is_open:
+        if not self.is_open or not self._armed:
             return
         was = self.enabled
         self.enabled = False
         try:
             self._disable()
+            self._armed = False
         except Exception as exc:  # the session is ending; report and carry on
             log.warning("%s drive: disable failed: %s", self.kind, exc)
         if was:

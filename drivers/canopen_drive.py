@@ -378,7 +378,7 @@ class CanopenDrive(Drive):
                              f"{', '.join(f'0x{i:04X}' for i, _ in missing)} (remap with drive.sdo)")
         self._decoders = {p.cob_id: _TpdoDecoder(1 << k, p) for k, p in enumerate(self.tpdos)}
         self._all_bits = (1 << len(self.tpdos)) - 1
-        self._has = {o: o in carried for o in ((0x606C, 0), (0x6077, 0), (0x603F, 0), (0x2001, 0))}
+        self._has_contact = (0x2001, 0) in carried
         log.info("CANopen %s: RPDO 0x%03X %s, TPDOs %s", self.where, self._rpdo_cob,
                  [f"0x{e:08X}" for e in self.rpdo.entries],
                  {f"0x{p.cob_id:03X}": [f"0x{e:08X}" for e in p.entries] for p in self.tpdos})
@@ -467,17 +467,17 @@ class CanopenDrive(Drive):
         return fb
 
     def _decode(self, fresh: bool) -> Feedback:
-        raw = self._raw
-        has = self._has
-        rated = self.rated_force_N / 1000.0
+        """Scale the last raw TPDO values to SI (nan for an object no TPDO carries)."""
+        g = self._raw.get
         cpm = self.counts_per_m
+        vel, tq, contact = g((0x606C, 0)), g((0x6077, 0)), g((0x2001, 0))
         fb = Feedback(
-            position_m=raw.get((0x6064, 0), 0) / cpm,
-            velocity_m_s=raw[(0x606C, 0)] / cpm if has[(0x606C, 0)] and (0x606C, 0) in raw else math.nan,
-            force_actual_N=raw[(0x6077, 0)] * rated if has[(0x6077, 0)] and (0x6077, 0) in raw else math.nan,
-            contact_force_N=raw[(0x2001, 0)] / 1000.0 if has[(0x2001, 0)] and (0x2001, 0) in raw else math.nan,
-            statusword=raw.get((0x6041, 0), 0),
-            error_code=raw.get((0x603F, 0), 0),
+            position_m=g((0x6064, 0), 0) / cpm,
+            velocity_m_s=vel / cpm if vel is not None else math.nan,
+            force_actual_N=tq * self.rated_force_N / 1000.0 if tq is not None else math.nan,
+            contact_force_N=contact / 1000.0 if contact is not None else math.nan,
+            statusword=g((0x6041, 0), 0),
+            error_code=g((0x603F, 0), 0),
             fresh=fresh,
         )
         self._fb = fb
@@ -577,7 +577,7 @@ class CanopenDrive(Drive):
 
     def truth(self) -> dict:
         """Ground truth the drive reports: the contact force [N] when 0x2001 is mapped."""
-        if getattr(self, "_has", {}).get((0x2001, 0)):
+        if getattr(self, "_has_contact", False):
             return {"f_ext": self._fb.contact_force_N}
         return {}
 

@@ -420,5 +420,13 @@ cdef class LoopCore:
         return NCOL
 
     def skip(self, Py_ssize_t cycles):
-        """Advance the cycle index over missed real-time cycles (rows stay NaN)."""
-        self.k = min(self.k + cycles, self.n)
+        """Advance the cycle index over missed real-time cycles: their rows hold only t."""
+        cdef Py_ssize_t k, j, row
+        cdef Py_ssize_t stop = min(self.k + cycles, self.n)
+        for k in range(self.k, stop):
+            row = k % self.rec.shape[0]
+            for j in range(NCOL):
+                self.rec[row, j] = NAN
+            self.rec[row, C_T] = k * self.ts
+            self.rec[row, C_FRESH] = 0.0
+        self.k = stop

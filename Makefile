@@ -7,6 +7,7 @@ PYX := $(wildcard hil/*.pyx drivers/*.pyx estimator_cy/*.pyx virtual_servo/*.pyx
 BUILT := $(VENV)/.built
 DEMO_OUT ?= runs/demo
 DEMO_SCENARIO ?= thesis7-self-correcting-sine
+DEMO_DRIVE ?= configs/drives/virtual-servo-inprocess.yaml
 
 .PHONY: install build demo test bench clean
 
@@ -28,7 +29,7 @@ install: $(INSTALLED)
 build: $(BUILT)
 
 demo: build
-	$(BIN)/hil run $(DEMO_SCENARIO) --out $(DEMO_OUT)
+	$(BIN)/hil run $(DEMO_SCENARIO) --drive $(DEMO_DRIVE) --out $(DEMO_OUT)
 
 test: build
 	$(BIN)/python -m pytest

@@ -28,7 +28,12 @@ def backend_class(kind: str) -> type:
 
 def open_drive(cfg, **kwargs) -> Drive:
     """Create (not yet open) the drive backend a :class:`hil.config.RunConfig` asks for."""
-    return backend_class(cfg.drive.kind).from_config(cfg, **kwargs)
+    drive = backend_class(cfg.drive.kind).from_config(cfg, **kwargs)
+    if cfg.drive.kind == "canopen" and cfg.drive.virtual_servo == "inprocess":
+        from virtual_servo.inprocess import InProcessCanServo
+
+        drive.companions.append(InProcessCanServo(cfg))
+    return drive
 
 
 __all__ = ["BACKENDS", "Drive", "DriveError", "DriveFault", "DriveTimeout", "Feedback",

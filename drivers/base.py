@@ -82,12 +82,20 @@ class Drive(ABC):
         self.cycles = 0
         self.last_feedback = Feedback()
         self._armed = False  # enable() was attempted and no disable() has completed since
+        #: emulators started before open() and closed after close() (the in-process servo)
+        self.companions: list = []
 
     # -- public API ---------------------------------------------------------------------
     def open(self) -> None:
         if self.is_open:
             return
-        self._open()
+        for c in self.companions:
+            c.start()
+        try:
+            self._open()
+        except BaseException:
+            self._close_companions()
+            raise
         self.is_open = True
         log.debug("%s drive opened", self.kind)
 
@@ -153,6 +161,14 @@ class Drive(ABC):
             self._close()
         finally:
             self.is_open = False
+            self._close_companions()
+
+    def _close_companions(self) -> None:
+        for c in reversed(self.companions):
+            try:
+                c.close()
+            except Exception as exc:  # noqa: BLE001
+                log.warning("closing %r failed: %s", c, exc)
 
     def fault_reset(self) -> None:
         """Clear a drive fault (CiA 402 controlword bit 7)."""

@@ -201,7 +201,7 @@ cdef class LoopCore:
     cdef public bint fallback_active
     cdef double fb_x, fb_v, fb_fext
     cdef double[::1] pend_val
-    cdef public double contact_a, fext_filtered
+    cdef public double contact_a, fext_filtered, max_jump, last_raw
     cdef Py_ssize_t pend_len, pend_pos, pend_clean
     cdef public double x_init
 
@@ -213,7 +213,8 @@ cdef class LoopCore:
                  int force_limit_cycles=0, int delay_source=0, bint adaptive=False,
                  double fixed_delay=0.0, double contact_threshold=1e300,
                  Py_ssize_t contact_hold=0, int low_conf_policy=0, Py_ssize_t low_conf_cycles=0, double x_init=0.0,
-                 Py_ssize_t accept_delay=0, double contact_filter_rad_s=50.0):
+                 Py_ssize_t accept_delay=0, double contact_filter_rad_s=50.0,
+                 double max_jump_s=1e300):
         if rec.shape[1] != NCOL:
             raise ValueError(f"record buffer needs {NCOL} columns")
         self.robot = robot
@@ -264,6 +265,8 @@ cdef class LoopCore:
         self.pend_len = accept_delay + 1
         self.contact_a = contact_filter_rad_s * ts / (1.0 + contact_filter_rad_s * ts)
         self.fext_filtered = 0.0
+        self.max_jump = max_jump_s
+        self.last_raw = NAN
         self.pend_val = np.full(self.pend_len, NAN)
         self.pend_pos = 0
         self.pend_clean = 0
@@ -326,6 +329,13 @@ cdef class LoopCore:
         self.pend_pos = (self.pend_pos + 1) % self.pend_len
         # oldest pending estimate, usable only if no contact was seen since it was made
         rtt_corr = self.pend_val[self.pend_pos] if self.pend_clean >= self.pend_len else NAN
+        # consistency gate: an isolated jump (a spurious peak for one evaluation) is ignored;
+        # a real change of delay is accepted from its second consistent estimate on
+        if isfinite(rtt_corr):
+            lag = rtt_corr
+            if not (fabs(rtt_corr - self.last_raw) <= self.max_jump):
+                rtt_corr = NAN
+            self.last_raw = lag
         accept = False
         delay = rtt_corr
         if self.delay_source == 0:

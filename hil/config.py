@@ -177,6 +177,8 @@ class EstimatorConfig:
                                      doc="no estimate while the low-passed |f_ext_est| is above")
     contact_filter_rad_s: float = num(50.0, 0.0, lo_open=True, unit="rad/s",
                                       doc="low-pass of the reaction force for the contact gate")
+    max_jump_s: float = num(0.005, 0.0, lo_open=True, unit="s",
+                            doc="ignore an estimate this far from the previous one")
     accept_delay_s: float = num(0.0, 0.0, unit="s",
                                 doc="estimates wait this long; contact meanwhile discards them")
     max_rate_s_per_s: float = num(0.5, 0.0, lo_open=True, unit="s/s",
@@ -236,6 +238,7 @@ class DriveConfig:
     bus: BusConfig = sub(BusConfig)
     node_id: int = num(1, 1, 127)
     eds: str = ""
+    virtual_servo: Literal["none", "inprocess"] = "none"  # inprocess: start the node here too
     sdo: tuple = field(default=(), metadata={"item": SdoWrite})
     heartbeat_period_s: float = num(0.1, 0.0, unit="s", doc="0x1017 producer time on the drive")
     heartbeat_timeout_s: float = num(0.35, 0.0, lo_open=True, unit="s")

@@ -150,7 +150,7 @@ class Session:
             low_conf_cycles=int(round(s.low_confidence_after_s / ts)) if adaptive else 0,
             x_init=cfg.plant.initial_position_m,
             accept_delay=int(round(e.accept_delay_s / ts)),
-            contact_filter_rad_s=e.contact_filter_rad_s)
+            contact_filter_rad_s=e.contact_filter_rad_s, max_jump_s=e.max_jump_s)
         self.recorder = Recorder(self.out_dir)
 
     def _header(self) -> dict:
@@ -191,9 +191,12 @@ class Session:
         wall0 = time.perf_counter()
         last_f = 0.0
         bar = _Progress(n, ts, enabled=self.progress, status=self.status)
+        phase = "open"
         try:
             drive.open()
+            phase = "enable"
             drive.enable()
+            phase = "cycle"
             if realtime:
                 from hil.rtsched import apply_realtime_settings
 
@@ -245,7 +248,11 @@ class Session:
         except KeyboardInterrupt:
             outcome, stop_reason = "interrupted", "signal SIGINT"
         except DriveError as exc:
-            outcome, stop_reason = "safety_stop", f"{exc.reason}: {exc}"
+            # a drive that cannot be set up is an error; one that fails while running stops
+            # the session safely
+            outcome = "safety_stop" if phase == "cycle" else "error"
+            stop_reason = f"{exc.reason}: {exc}" if phase == "cycle" else (
+                f"{exc.reason} during {phase}: {exc}")
         except Exception as exc:  # noqa: BLE001 - recorded, drive disabled, then re-raised by CLI
             log.exception("session error")
             outcome, stop_reason = "error", f"{type(exc).__name__}: {exc}"

@@ -26,12 +26,14 @@ from virtual_servo.serial_endpoint import PtyTransport, SerialServo, TcpTranspor
 REPO = Path(__file__).resolve().parents[1]
 DRIVE_YAML = REPO / "configs" / "drives" / "virtual-servo-pty.yaml"
 SCENARIO = REPO / "configs" / "scenarios" / "thesis2-smith-right-delay.yaml"
+#: time-outs for tests that do not test them: the host can pause 100+ ms (two threads, one GIL)
+ROBUST = ("drive.feedback_timeout_s=1.0", "drive.heartbeat_timeout_s=2.0")
 
 
 # --------------------------------------------------------------- fixtures
 @pytest.fixture
 def cfg():
-    return load_config(DRIVE_YAML)
+    return load_config(DRIVE_YAML, list(ROBUST))
 
 
 @pytest.fixture
@@ -135,8 +137,9 @@ def test_cycles_match_direct_drive(make_servo, make_drive):
     encoder count, 1 um), force actual to the per mille, velocity to 1 count/s, contact force to
     1 mN. (Fed the unrounded forces, the direct drive drifts away open loop: the per-mille
     rounding is the only difference, and a closed loop absorbs it, see test_serial_e2e.py.)"""
-    c = load_config(DRIVE_YAML, ["plant.contact.enabled=true", "plant.contact.position_m=0.002",
-                                 "plant.force_noise_N=0.05", "seed=7"])
+    c = load_config(DRIVE_YAML, [*ROBUST, "plant.contact.enabled=true",
+                                 "plant.contact.position_m=0.002", "plant.force_noise_N=0.05",
+                                 "seed=7"])
     servo = make_servo(c)
     d = make_drive(servo.url, c)
     quant = DirectDrive.from_config(c)
@@ -185,22 +188,34 @@ def test_tcp_transport_one_master_at_a_time(cfg, make_servo, make_drive):
 
 
 # --------------------------------------------------------------- faults and errors
+def _raw_frame(wire_version: int, mtype: int, payload: bytes, seq: int = 0) -> bytes:
+    body = bytes([wire_version, mtype]) + seq.to_bytes(2, "little") + payload
+    return P.cobs_encode(body + P.crc16_ccitt_false(body).to_bytes(2, "little")) + b"\x00"
+
+
 def test_garbage_mid_run_is_counted_and_the_session_continues(servo, make_drive, tmp_path):
-    c = scenario_cfg("duration_s=1.0")
+    c = scenario_cfg("duration_s=1.0", "drive.feedback_timeout_s=0.2", "drive.heartbeat_timeout_s=2.0")
     d = make_drive(servo.url, c, cls=HookedDrive)
+    bad_crc = bytearray(P.encode(P.Heartbeat(5, 100), 9))
+    bad_crc[6] ^= 0x01  # a payload byte, still non-zero: COBS fine, CRC wrong
     d.hooks = {
-        100: lambda: servo.inject_bytes(b"\x00\x13\x37\xff\xfe\x00"),       # a bad frame of its own
-        200: lambda: servo.inject_bytes(bytes(range(1, 40))),               # glued to a FEEDBACK
-        300: lambda: servo.inject_bytes(b"\x00" + bytes([0x55]) * 300),     # overlong
-        400: lambda: servo.inject_bytes(b"\x00\x01\x00\x02\x00"),          # COBS-valid, too short
+        100: lambda: servo.inject_bytes(b"\x00\x13\x37\xff\xfe\x00"),      # bad COBS, own frame
+        150: lambda: servo.inject_bytes(b"\x00" + bytes(bad_crc)),           # CRC error
+        200: lambda: servo.inject_bytes(bytes(range(1, 40))),                # glued to a FEEDBACK
+        300: lambda: servo.inject_bytes(b"\x00" + bytes([0x55]) * 300),      # overlong, eats one
+        400: lambda: servo.inject_bytes(b"\x00\x01\x00\x02\x00"),           # too short
+        500: lambda: servo.inject_bytes(_raw_frame(0x02, 0x83, bytes(25))),  # wrong wire version
+        600: lambda: servo.inject_bytes(_raw_frame(0x01, 0x9F, b"\x01\x02")),  # unknown type
     }
     r = Session(c, out_dir=tmp_path / "run", drive=d).run()
     assert r.outcome == "completed", r.stop_reason
+    assert not d.hooks
     st = d.link_stats()
-    assert st["crc_errors"] >= 2 and st["framing_errors"] >= 2 and st["overlong_frames"] == 1
+    assert st["crc_errors"] >= 1 and st["framing_errors"] >= 3 and st["overlong_frames"] == 1
+    assert st["protocol_errors"] == 1 and st["unknown_type"] == 1
     assert st["bytes_discarded"] > 300
-    # only the FEEDBACK the garbage was glued to (and the one after the overlong run) is lost
-    assert 1 <= st["feedback_timeouts"] <= 2
+    # only the FEEDBACKs the garbage was glued to (cycles 200 and 300) are lost
+    assert st["feedback_timeouts"] - st["late_feedback"] == 2  # (a host pause adds both)
     assert r.summary["cycles"] == c.cycles
     assert servo.state is State.SWITCH_ON_DISABLED
 
@@ -212,7 +227,8 @@ def test_silent_drive_stops_the_session_within_the_bound(how, servo, make_drive,
     heartbeat_timeout_s, sooner. Either way: safety_stop within watchdog_cycles x
     feedback_timeout_s (+ one feedback_timeout_s for the disable), recording intact, drive
     disabled."""
-    c = scenario_cfg("duration_s=2.0", "safety.watchdog_cycles=12")
+    c = scenario_cfg("duration_s=2.0", "safety.watchdog_cycles=12",
+                     "drive.feedback_timeout_s=0.05", "drive.heartbeat_timeout_s=0.35")
     d = make_drive(servo.url, c, cls=HookedDrive)
     at = 300
     marks = {}
@@ -270,7 +286,7 @@ def test_emcy_raises_drive_fault_and_enable_resets_it(servo, make_drive):
 
 
 def test_session_ends_with_safety_stop_on_emcy(servo, make_drive, tmp_path):
-    c = scenario_cfg("duration_s=1.0")
+    c = scenario_cfg("duration_s=1.0", *ROBUST)
     d = make_drive(servo.url, c, cls=HookedDrive)
     d.hooks = {200: lambda: servo.inject_fault(0x8611)}
     r = Session(c, out_dir=tmp_path / "run", drive=d).run()
@@ -302,14 +318,14 @@ def test_no_answer_at_open_is_a_timeout_naming_the_port(port, make_drive):
             d.open()
         assert time.monotonic() - t0 < 1.0
         assert url in str(ei.value) and "no drive answers" in str(ei.value)
-        assert d.stats["hello_retries"] >= 2
+        assert d.stats["hello_retries"] >= 1  # HELLO every 0.1 s
     finally:
         if tr:
             tr.close()
 
 
 def test_heartbeat_lost_is_drive_timeout(servo, make_drive):
-    d = make_drive(servo.url)
+    d = make_drive(servo.url, heartbeat_timeout_s=0.35)
     d.enable()
     servo.heartbeat_enabled = False
     t0 = time.monotonic()
@@ -321,10 +337,10 @@ def test_heartbeat_lost_is_drive_timeout(servo, make_drive):
 
 
 def test_configuration_mismatches_are_refused(cfg, servo, make_drive):
-    c2 = load_config(DRIVE_YAML, ["drive.rated_force_N=200"])
+    c2 = load_config(DRIVE_YAML, [*ROBUST, "drive.rated_force_N=200"])
     with pytest.raises(DriveError, match="0x6076.*rated_force_N"):
         make_drive(servo.url, c2).open()
-    c3 = load_config(DRIVE_YAML, ["sample_time_s=0.002"])
+    c3 = load_config(DRIVE_YAML, [*ROBUST, "sample_time_s=0.002"])
     with pytest.raises(DriveError, match="0x1006:00 = 2000 refused: 0x06090030"):
         make_drive(servo.url, c3).open()
     with pytest.raises(ValueError, match="servo prints"):

@@ -189,7 +189,11 @@ class VirtualServoNode:
         self._timer = threading.Thread(target=self._timer_loop, name=f"servo{node_id}-heartbeat",
                                        daemon=True)
         self._timer.start()
-        self._notifier = can.Notifier(bus, [self._on_frame], timeout=0.05)
+        if hasattr(bus, "set_handler"):  # hilsync: frames handled in the sender's thread
+            bus.set_handler(self._on_frame)
+            self._notifier = None
+        else:
+            self._notifier = can.Notifier(bus, [self._on_frame], timeout=0.05)
         log.info("virtual servo node %d up (%s)", node_id, bus.channel_info)
 
     # -- public ---------------------------------------------------------------------------
@@ -235,7 +239,10 @@ class VirtualServoNode:
             return
         self._closed = True
         self._stop.set()
-        self._notifier.stop(1.0)
+        if self._notifier is not None:
+            self._notifier.stop(1.0)
+        elif hasattr(self.bus, "set_handler"):
+            self.bus.set_handler(None)
         self._timer.join(1.0)
         self._network.nodes.pop(self.node_id, None)
         self._od_node.remove_network()
@@ -632,7 +639,7 @@ def run_servo(cfg, *, bus: can.BusABC | None = None, stop_event: threading.Event
         if ready_callback is not None:
             ready_callback(node)
         while not stop.wait(0.2):
-            exc = node._notifier.exception
+            exc = node._notifier.exception if node._notifier is not None else None
             if exc is not None:
                 raise exc
     finally:

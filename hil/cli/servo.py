@@ -28,6 +28,12 @@ def run(args) -> int:
             hub = CanHub(host=cfg.drive.bus.options.get("host", "127.0.0.1"), port=port).start()
             host, hport = hub.address
             print(f"hub listening on {host}:{hport}", flush=True)
+            if cfg.drive.bus.interface == "socketcand":
+                import dataclasses
+
+                bus = dataclasses.replace(cfg.drive.bus, options=dict(
+                    cfg.drive.bus.options, host=host, port=hport))
+                cfg = dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive, bus=bus))
         try:
             run_servo(cfg)
         finally:

@@ -1,0 +1,14 @@
+# The virtual servo in its own process on SocketCAN vcan0 (Linux with the vcan module:
+#   sudo modprobe vcan; sudo ip link add dev vcan0 type vcan; sudo ip link set up vcan0):
+#   terminal 1:  hil servo configs/drives/virtual-servo-vcan.yaml
+#   terminal 2:  hil run thesis7-self-correcting-sine --drive configs/drives/virtual-servo-vcan.yaml
+include: direct-thesis-motor.yaml
+drive:
+  kind: canopen
+  bus: {interface: socketcan, channel: vcan0}
+  node_id: 5
+  rated_force_N: 20.0
+  counts_per_m: 1.0e6
+  heartbeat_period_s: 0.1
+  heartbeat_timeout_s: 0.5
+  feedback_timeout_s: 0.5

@@ -1,0 +1,110 @@
+"""End to end over a pty with the virtual servo in its own process (``hil servo``).
+
+The scenario is the self-correcting Smith predictor under a sinusoidal round trip (thesis 7),
+shortened to 4 s. The serial run is compared with the direct backend on the same config and seed:
+it equals, to float rounding, a direct run whose forces are rounded to the per-mille grid (the only
+difference the serial link makes), and stays close to the plain direct run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import selectors
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.direct import DirectDrive
+from hil.config import load_config
+from hil.session import Session
+
+REPO = Path(__file__).resolve().parents[1]
+DRIVE_YAML = REPO / "configs" / "drives" / "virtual-servo-pty.yaml"
+_SCEN = REPO / "configs" / "scenarios"
+SCENARIO = next(p for p in (_SCEN / "thesis7-self-correcting-sine.yaml",
+                            _SCEN / "thesis2-smith-right-delay.yaml") if p.exists())
+HIL = Path(sys.executable).with_name("hil")
+#: the host can pause 100+ ms: generous time-outs so that no cycle is missed
+OVERRIDES = ["duration_s=4", "drive.feedback_timeout_s=1.0", "drive.heartbeat_timeout_s=2.0"]
+
+
+class PerMilleDirect(DirectDrive):
+    """The direct backend with the serial link's force resolution (per mille of rated)."""
+
+    rated_force_N = 100.0
+
+    def _command(self, force_N: float) -> None:
+        r = self.rated_force_N
+        super()._command(round(force_N * 1000.0 / r) * r / 1000.0)
+
+
+def start_servo(drive_yaml: Path, log_path: Path, timeout: float = 20.0):
+    """``hil servo DRIVE.yaml`` in its own process (stderr to ``log_path``); returns (process,
+    printed pty path)."""
+    cmd = [str(HIL) if HIL.exists() else sys.executable, "servo", str(drive_yaml)]
+    if not HIL.exists():
+        cmd[1:1] = ["-m", "hil.cli.main"]
+    with open(log_path, "wb") as err:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=err,
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout
+    line = b""
+    while b"\n" not in line:
+        if time.monotonic() > deadline or proc.poll() is not None:
+            proc.kill()
+            proc.wait(5)
+            raise RuntimeError(f"servo did not start: {line!r} {log_path.read_text()!r}")
+        if sel.select(0.1):
+            line += os.read(proc.stdout.fileno(), 4096)
+    sel.close()
+    words = line.split(b"\n")[0].decode().split()
+    assert words[:2] == ["servo", "pty"], line
+    return proc, words[2]
+
+
+@pytest.mark.slow
+def test_self_correcting_scenario_over_a_pty_matches_direct(tmp_path):
+    base = load_config(SCENARIO, OVERRIDES)
+    drive_cfg = load_config(DRIVE_YAML, [o for o in OVERRIDES if o.startswith("drive.")])
+    serial_cfg = dataclasses.replace(base, drive=drive_cfg.drive, plant=drive_cfg.plant)
+    log_path = tmp_path / "servo.log"
+    proc, pty_path = start_servo(DRIVE_YAML, log_path)
+    try:
+        session = Session(serial_cfg, out_dir=tmp_path / "serial",
+                          drive_kwargs={"port": pty_path})
+        r = session.run()
+        link = session.drive.link_stats()
+    finally:
+        proc.terminate()
+        try:
+            rc = proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rc = proc.wait(5)
+        proc.stdout.close()
+    assert rc == 0, log_path.read_text()  # SIGTERM: a clean stop
+    assert r.outcome == "completed", r.stop_reason
+    assert r.summary["cycles"] == base.cycles
+    assert link["feedback_timeouts"] == 0 and link["crc_errors"] == 0
+    assert link["framing_errors"] == 0 and link["late_commands"] == 0
+    rms = r.summary["tracking_rms_m"]
+    assert rms < 5e-3  # sane: the reference is a 10 mm sine; the direct run gives ~2.7 mm
+
+    direct = Session(base, out_dir=tmp_path / "direct").run()
+    pm = PerMilleDirect.from_config(base)
+    pm.rated_force_N = serial_cfg.drive.rated_force_N
+    quant = Session(base, out_dir=tmp_path / "quant", drive=pm).run()
+    for other in (direct, quant):
+        assert other.outcome == "completed"
+    x = r.columns["x"]
+    # the serial link changes only the force resolution: identical to the per-mille direct run
+    assert np.max(np.abs(x - quant.columns["x"])) < 1e-9
+    # and close to the plain direct run (same seed): per-mille rounding, absorbed by the loop
+    assert np.max(np.abs(x - direct.columns["x"])) < 0.5e-3
+    assert abs(rms - direct.summary["tracking_rms_m"]) < 0.05e-3

@@ -1,0 +1,96 @@
+"""``hilsync``: an in-process python-can bus that can deliver frames synchronously.
+
+Like python-can's ``virtual`` interface, every bus object on a channel receives the frames the
+others send. A bus object with a *handler* (:meth:`SyncBus.set_handler`) has each frame
+handed to that callable at once, in the sender's thread; the others queue frames for
+``recv()``. The virtual servo registers its frame handler this way, so a lockstep session
+against it needs no thread hand-off per cycle: SYNC in, plant step, TPDOs queued, all before
+``send()`` returns. Deterministic, and several times faster than the ``virtual`` interface,
+whose notifier thread costs two context switches per cycle.
+
+Registered as python-can interface ``hilsync`` (``can.Bus(interface="hilsync", channel=...)``).
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from typing import Callable
+
+import can
+
+_channels: dict[str, list["SyncBus"]] = {}
+_channels_lock = threading.Lock()
+
+
+class SyncBus(can.BusABC):
+    """One attachment to an in-process channel (see the module docstring)."""
+
+    def __init__(self, channel: str = "hilsync0", receive_own_messages: bool = False,
+                 **kwargs: object) -> None:
+        super().__init__(channel=channel, **kwargs)
+        self.channel = str(channel)
+        self.channel_info = f"hilsync channel {self.channel}"
+        self.receive_own_messages = receive_own_messages
+        self._queue: collections.deque[can.Message] = collections.deque()
+        self._cond = threading.Condition()
+        self._handler: Callable[[can.Message], object] | None = None
+        self._open = True
+        with _channels_lock:
+            _channels.setdefault(self.channel, []).append(self)
+
+    def set_handler(self, handler: Callable[[can.Message], object] | None) -> None:
+        """Deliver frames to ``handler(msg)`` synchronously instead of queueing them."""
+        self._handler = handler
+
+    def _deliver(self, msg: can.Message) -> None:
+        if self._handler is not None:
+            self._handler(msg)
+            return
+        with self._cond:
+            self._queue.append(msg)
+            self._cond.notify()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not self._open:
+            raise can.CanOperationError("hilsync bus is shut down")
+        now = time.time()
+        with _channels_lock:
+            peers = list(_channels.get(self.channel, ()))
+        for peer in peers:
+            if peer is self and not self.receive_own_messages:
+                continue
+            copy = can.Message(timestamp=now, arbitration_id=msg.arbitration_id,
+                               is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                               is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=msg.data,
+                               is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
+                               channel=self.channel, is_rx=peer is not self)
+            peer._deliver(copy)
+
+    def _recv_internal(self, timeout: float | None):
+        q = self._queue
+        if q:
+            return q.popleft(), False
+        if timeout == 0:
+            return None, False
+        with self._cond:
+            if not q:
+                self._cond.wait(timeout)
+            if q:
+                return q.popleft(), False
+        return None, False
+
+    def shutdown(self) -> None:
+        if not self._open:
+            return
+        self._open = False
+        self._handler = None
+        with _channels_lock:
+            peers = _channels.get(self.channel, [])
+            if self in peers:
+                peers.remove(self)
+            if not peers:
+                _channels.pop(self.channel, None)
+        with self._cond:
+            self._cond.notify_all()
+        super().shutdown()

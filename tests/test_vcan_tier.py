@@ -90,6 +90,7 @@ def test_vcan_tier():
     assert rc is not None, f"vcan tier did not finish within {TIER_TIMEOUT:.0f} s\n{report}"
     assert rc == 0, f"vcan tier failed (exit {rc})\n{report}"
     summary = _last_line(out)
+    print(f"vcan tier (inside): {summary}")
     assert re.search(r"\b\d+ passed\b", summary) and "no tests ran" not in out, (
         f"vcan tier ran no tests: {summary!r}\n{report}"
     )

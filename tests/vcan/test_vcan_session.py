@@ -1,0 +1,65 @@
+"""End to end on a real SocketCAN vcan0: the virtual servo and the session as separate
+processes over python-can's ``socketcan`` interface (runs inside the vcan guest here)."""
+import dataclasses
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from can_procs import servo_process  # noqa: E402
+
+from hil.config import load_config  # noqa: E402
+from hil.recorder import read_samples  # noqa: E402
+from hil.scenarios import resolve  # noqa: E402
+from hil.session import Session  # noqa: E402
+
+DRIVE = "configs/drives/virtual-servo-vcan.yaml"
+
+
+def vcan_cfg(channel, *overrides, duration=3.0):
+    base = load_config(resolve("thesis7-self-correcting-sine"), [f"duration_s={duration}"])
+    d = load_config(DRIVE, [f"drive.bus.channel={channel}", *overrides])
+    return base, dataclasses.replace(base, drive=d.drive, plant=d.plant)
+
+
+def test_self_correcting_scenario_end_to_end_over_vcan(vcan_channel, tmp_path):
+    log = tmp_path / "session.asc"
+    with servo_process(DRIVE, "--set", f"drive.bus.channel={vcan_channel}"):
+        base, cfg = vcan_cfg(vcan_channel)
+        res = Session(cfg, out_dir=tmp_path / "run", drive_kwargs={"can_log": str(log)}).run()
+    assert res.outcome == "completed", res.stop_reason
+    direct = Session(base).run()
+    dx = np.abs(res.columns["x"] - direct.columns["x"])
+    assert dx.max() < 50e-6
+    assert res.summary["estimator"]["rtt_est_rmse_s"] < 0.006
+    # the frame log, written by python-can's ASC writer, reads back with its reader
+    frames = list(can.LogReader(str(log)))
+    ids = {m.arbitration_id for m in frames}
+    assert {0x080, 0x205, 0x185, 0x285, 0x705} <= ids
+    assert sum(m.arbitration_id == 0x080 for m in frames) >= cfg.cycles
+
+
+def test_heartbeat_loss_over_vcan_stops_the_session_safely(vcan_channel, tmp_path):
+    with servo_process(DRIVE, "--set", f"drive.bus.channel={vcan_channel}") as (servo, _):
+        _, cfg = vcan_cfg(vcan_channel, duration=30.0)
+        killed = {}
+
+        def kill_later():
+            time.sleep(1.0)
+            servo.send_signal(signal.SIGKILL)
+            killed["t"] = time.monotonic()
+
+        threading.Thread(target=kill_later, daemon=True).start()
+        res = Session(cfg, out_dir=tmp_path).run()
+        stopped = time.monotonic()
+    assert res.outcome == "safety_stop"
+    assert "heartbeat" in res.stop_reason or "watchdog" in res.stop_reason
+    assert stopped - killed["t"] < 3.0
+    cols, meta, truncated = read_samples(tmp_path)
+    assert not truncated and len(cols["t"]) == meta["metrics"]["cycles"] > 100

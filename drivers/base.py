@@ -131,10 +131,10 @@ class Drive(ABC):
     def skip(self, cycles: int) -> None:
         """Real-time overrun: ``cycles`` cycle boundaries passed without a sample.
 
-        A real drive keeps applying its last force meanwhile, by itself. The emulated plants
-        (direct backend, virtual servo) advance one period per cycle served, as the virtual
-        servo does per SYNC, so for them a missed cycle pauses the emulated world; the default
-        hook does nothing.
+        A real drive keeps applying its last force meanwhile, by itself (the default hook does
+        nothing). The emulated plants do the same: the direct backend steps its plant over the
+        gap, and the CANopen backend's SYNC counter tells the virtual servo how many periods
+        passed.
         """
         if cycles > 0 and self.enabled:
             self._skip(cycles)

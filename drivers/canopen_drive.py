@@ -66,8 +66,12 @@ _SDO_ABORT_TEXT = {
 def open_bus(bus_cfg) -> can.BusABC:
     """A python-can bus for a :class:`hil.config.BusConfig` (``options`` passed as keywords,
     e.g. ``host``/``port`` for the socketcand interface)."""
-    return can.Bus(interface=bus_cfg.interface, channel=bus_cfg.channel,
-                   bitrate=bus_cfg.bitrate, **dict(bus_cfg.options))
+    try:
+        return can.Bus(interface=bus_cfg.interface, channel=bus_cfg.channel,
+                       bitrate=bus_cfg.bitrate, **dict(bus_cfg.options))
+    except (can.CanError, OSError, TimeoutError, ValueError, ImportError) as exc:
+        raise DriveTimeout(f"cannot open CAN bus {bus_description(bus_cfg)}: "
+                           f"{type(exc).__name__}: {exc}") from exc
 
 
 def bus_description(bus_cfg) -> str:
@@ -124,7 +128,8 @@ class CanopenDrive(Drive):
                  rated_force_N: float, counts_per_m: float, eds: str = "",
                  sdo_writes: tuple = (), heartbeat_period_s: float = 0.1,
                  heartbeat_timeout_s: float = 0.35, sdo_timeout_s: float = 0.5,
-                 feedback_timeout_s: float = 0.05, bus: can.BusABC | None = None,
+                 feedback_timeout_s: float = 0.05, sync_counter: bool = False,
+                 bus: can.BusABC | None = None,
                  can_log: str | Path | None = None) -> None:
         super().__init__(sample_time_s, force_limit_N)
         if not rated_force_N > 0 or not counts_per_m > 0:
@@ -142,6 +147,8 @@ class CanopenDrive(Drive):
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.sdo_timeout_s = float(sdo_timeout_s)
         self.feedback_timeout_s = float(feedback_timeout_s)
+        self.sync_counter = bool(sync_counter)
+        self._sync_count = 0
         self.enable_timeout_s = max(1.0, 4.0 * self.sdo_timeout_s)
         self.can_log = str(can_log) if can_log else None
         self._given_bus = bus
@@ -167,7 +174,8 @@ class CanopenDrive(Drive):
                    counts_per_m=d.counts_per_m, eds=d.eds, sdo_writes=d.sdo,
                    heartbeat_period_s=d.heartbeat_period_s,
                    heartbeat_timeout_s=d.heartbeat_timeout_s, sdo_timeout_s=d.sdo_timeout_s,
-                   feedback_timeout_s=d.feedback_timeout_s, bus=bus, can_log=can_log)
+                   feedback_timeout_s=d.feedback_timeout_s, sync_counter=d.sync_counter,
+                   bus=bus, can_log=can_log)
 
     @property
     def where(self) -> str:
@@ -428,7 +436,11 @@ class CanopenDrive(Drive):
         # frames that came between cycles: heartbeat/EMCY count, TPDOs are late
         while (msg := bus.recv(0.0)) is not None:
             self._other_frame(msg, late=True)
-        self._send(L.COB_SYNC)
+        if self.sync_counter:
+            self._sync_count = self._sync_count % 240 + 1
+            self._send(L.COB_SYNC, bytes((self._sync_count,)))
+        else:
+            self._send(L.COB_SYNC)
         got = 0
         deadline = time.monotonic() + self.feedback_timeout_s
         while got != self._all_bits:
@@ -552,6 +564,10 @@ class CanopenDrive(Drive):
                                  f"0x{code:04X} ({L.emcy_meaning(code)})", code)
             time.sleep(0.001)
         self._dead = False
+
+    def _skip(self, cycles: int) -> None:
+        # With the SYNC counter the drive sees the gap and advances its plant over it.
+        self._sync_count = (self._sync_count + cycles - 1) % 240 + 1 if self._sync_count else 0
 
     def _close(self) -> None:
         self._release()

@@ -47,6 +47,10 @@ class DirectDrive(Drive):
     def _command(self, force_N: float) -> None:
         self._latched = force_N
 
+    def _skip(self, cycles: int) -> None:
+        for _ in range(cycles):
+            self.plant.step(self._latched)
+
     def _disable(self) -> None:
         self._latched = 0.0
 

@@ -7,6 +7,7 @@ cdef class RobotSide:
     cdef public double av, ad
     cdef public double x_prev, v, z, f_prev, f_dis, f_ext_est
     cdef bint first
+    cdef public int gap
     cdef void measure(self, double x) noexcept nogil
     cdef double actuate(self, double u_d, double force_limit) noexcept nogil
 
@@ -27,6 +28,7 @@ cdef class MasterSide:
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil
     cdef double step(self, double x_fb, double v_fb, double x_ref, double v_ref,
                      double delay_s) noexcept nogil
+    cdef void hold(self, Py_ssize_t cycles) noexcept nogil
 
 
 cdef class DelayShaper:

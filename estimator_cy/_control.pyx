@@ -74,6 +74,7 @@ cdef class RobotSide:
 
     def reset(self):
         self.first = True
+        self.gap = 0
         self.x_prev = 0.0
         self.v = 0.0
         self.z = 0.0
@@ -91,7 +92,9 @@ cdef class RobotSide:
             model = self.rfob_bias + self.rfob_ripple * sin(2.0 * M_PI * x / self.rfob_period)
             self.z = -model
             self.f_prev = -model if self.dob_enabled else 0.0
-        self.v += self.av * ((x - self.x_prev) / self.ts - self.v)
+        # after missed cycles (gap) the difference spans 1 + gap periods
+        self.v += self.av * ((x - self.x_prev) / (self.ts * (1 + self.gap)) - self.v)
+        self.gap = 0
         self.x_prev = x
         self.z += self.ad * ((self.f_prev + c * self.v) - self.z)
         # f_dis = LPF(f - Mn a): minus the total disturbance, the force that cancels it.
@@ -261,6 +264,25 @@ cdef class MasterSide:
         self.u_prev2 = self.u_prev
         self.u_prev = self.u
         return self.u
+
+    cdef void hold(self, Py_ssize_t cycles) noexcept nogil:
+        """Missed cycles: u was held; advance the models and the history over them."""
+        cdef Py_ssize_t i
+        cdef double ts = self.ts, up = self.u_prev, d = self.d_cdob
+        for i in range(cycles):
+            self.x_m += self.v_m * ts + 0.5 * up / self.mn * ts * ts
+            self.v_m += up / self.mn * ts
+            self.head = (self.head + 1) % self.hist_len
+            self.hist_x[self.head] = self.x_m
+            self.hist_v[self.head] = self.v_m
+            if self.count < self.hist_len:
+                self.count += 1
+            self.x_d += self.v_d * ts + 0.5 * d / self.mn * ts * ts
+            self.v_d += d / self.mn * ts
+        self.u_prev2 = up
+
+    def py_hold(self, Py_ssize_t cycles):
+        self.hold(cycles)
 
     def py_step(self, double x_fb, double v_fb, double x_ref, double v_ref, double delay_s):
         """Python entry for tests; returns u [N]."""

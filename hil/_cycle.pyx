@@ -431,8 +431,19 @@ cdef class LoopCore:
 
     def skip(self, Py_ssize_t cycles):
         """Advance the cycle index over missed real-time cycles: their rows hold only t."""
-        cdef Py_ssize_t k, j, row
+        cdef Py_ssize_t k, j, row, i
         cdef Py_ssize_t stop = min(self.k + cycles, self.n)
+        cdef Py_ssize_t m = stop - self.k
+        # the robot side sees the gap in its next difference; the master's models advance
+        # under the held command; the estimator gets held samples so its lags stay in time
+        self.robot.gap += m
+        self.master.hold(m)
+        # the windows now span the gap: no estimate until they have refilled
+        if self.contact_left < self.contact_hold:
+            self.contact_left = self.contact_hold
+        if self.estimate:
+            for i in range(m):
+                self.estimator.update(self.master.u_fe, self.master.y_fe)
         for k in range(self.k, stop):
             row = k % self.rec.shape[0]
             for j in range(NCOL):

@@ -244,6 +244,7 @@ class DriveConfig:
     heartbeat_timeout_s: float = num(0.35, 0.0, lo_open=True, unit="s")
     sdo_timeout_s: float = num(0.5, 0.0, lo_open=True, unit="s")
     feedback_timeout_s: float = num(0.05, 0.0, lo_open=True, unit="s", doc="per-cycle wait")
+    sync_counter: bool = False  # CANopen SYNC with the CiA 301 counter byte (0x1019)
     # serial
     port: str = "loop://"
     baudrate: int = num(1000000, 1)

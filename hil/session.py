@@ -8,6 +8,7 @@ are on disk.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import platform
@@ -202,6 +203,11 @@ class Session:
 
                 rt_warnings = apply_realtime_settings(cfg.realtime.priority, cfg.realtime.cpu,
                                                       cfg.realtime.lock_memory)
+            if realtime:
+                # a collection in the middle of the loop costs milliseconds: collect now, then
+                # keep the collector off until the run ends
+                gc.collect()
+                gc.disable()
             clock.start()
             wall0 = time.perf_counter()
             sample, command, cycle = drive.sample, drive.command, core.cycle
@@ -258,6 +264,8 @@ class Session:
             outcome, stop_reason = "error", f"{type(exc).__name__}: {exc}"
         finally:
             wall = time.perf_counter() - wall0
+            if realtime:
+                gc.enable()
             self._shutdown(last_f, outcome)
             if old_handlers:
                 for s, h in old_handlers.items():

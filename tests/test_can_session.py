@@ -123,3 +123,57 @@ def test_garbage_on_the_hub_does_not_disturb_a_session(tmp_path):
         res = Session(cfg, out_dir=tmp_path).run()
         junk.close()
     assert res.outcome == "completed", res.stop_reason
+
+
+def _servo_state_by_sdo(port, node_id=5):
+    """Read the servo's statusword through the hub with canopen's own master classes."""
+    import canopen
+
+    from drivers.cia402 import state_from_statusword
+
+    net = canopen.Network()
+    net.connect(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+    try:
+        node = net.add_node(node_id, canopen.objectdictionary.ObjectDictionary())
+        node.sdo.RESPONSE_TIMEOUT = 1.0
+        raw = node.sdo.upload(0x6041, 0)
+        return state_from_statusword(int.from_bytes(raw[:2], "little"))
+    finally:
+        net.disconnect()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_during_realtime_run_against_servo_process_disables_the_drive(tmp_path, sig):
+    import json
+    import subprocess
+
+    from can_procs import HIL, ROOT
+    from drivers.cia402 import State
+
+    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as (_, port):
+        out = tmp_path / "run"
+        proc = subprocess.Popen(
+            [HIL, "run", "thesis7-self-correcting-sine", "--realtime", "--quiet", "--no-plots",
+             "--drive", str(ROOT / "configs/drives/virtual-servo-hub.yaml"),
+             "--set", f"drive.bus.options.port={port}", "--set", "duration_s=60",
+             "--set", "trajectory.kind=hold",  # VM stalls must not end the run first
+            
+             "--set", "recording.flush_interval_s=0.2", "--out", str(out)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            f = out / "samples.csv"
+            if f.exists() and f.stat().st_size > 20000:
+                break
+            time.sleep(0.05)
+        time.sleep(0.5)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=20)
+        state = _servo_state_by_sdo(port)
+    assert proc.returncode == 130, stderr
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["outcome"] == "interrupted"
+    cols, _, truncated = read_samples(out)
+    assert not truncated and len(cols["t"]) == meta["metrics"]["cycles"] > 500
+    assert state is State.SWITCH_ON_DISABLED

@@ -91,7 +91,8 @@ def _start_realtime_run(tmp_path, duration="30"):
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [HIL, "run", "thesis7-self-correcting-sine", "--realtime", "--no-plots", "--quiet",
-         "--set", f"duration_s={duration}", "--set", "recording.flush_interval_s=0.2",
+         "--set", f"duration_s={duration}", "--set", "trajectory.kind=hold",
+         "--set", "recording.flush_interval_s=0.2",
          "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 30

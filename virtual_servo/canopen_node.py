@@ -156,6 +156,7 @@ class VirtualServoNode:
         self._sync_lost_periods = int(sync_lost_periods)
         self._overload_ms = int(round(overload_time_s * 1000))
         self._first = True
+        self._sync_counter = 0
         self._sat_time = 0.0
         self._last_sync = time.monotonic()
         self._oe_since = self._last_sync
@@ -272,7 +273,7 @@ class VirtualServoNode:
         try:
             with self._lock:
                 if cid == self._cob_sync:
-                    self._on_sync()
+                    self._on_sync(msg.data[0] if len(msg.data) == 1 else 0)
                 elif cid in self._rpdo_by_cob:
                     if self._nmt == L.HB_OPERATIONAL:
                         self._on_rpdo(self._rpdo_by_cob[cid], msg.data)
@@ -295,7 +296,19 @@ class VirtualServoNode:
         for setter, value in zip(setters, st.unpack_from(data)):
             setter(value)
 
-    def _on_sync(self) -> None:
+    def _on_sync(self, counter: int = 0) -> None:
+        """One SYNC: advance the plant, then send the TPDOs sampled now.
+
+        A SYNC with a counter byte (CiA 301, 1..240) that skips values means the master missed
+        cycles: the plant advances one period per counter step under the latched force, as a
+        real drive's own cycle would have.
+        """
+        periods = 1
+        if counter:
+            last = self._sync_counter
+            if last:
+                periods = (counter - last) % 240 or 240
+            self._sync_counter = counter
         now = time.monotonic()
         self._last_sync = now
         self.stats["syncs"] += 1
@@ -306,8 +319,10 @@ class VirtualServoNode:
             if self._first:
                 self._first = False
             else:
-                p.step(self._force_N())
-                self.stats["steps"] += 1
+                force = self._force_N()
+                for _ in range(periods):
+                    p.step(force)
+                self.stats["steps"] += periods
                 if self._overload_ms > 0:
                     self._sat_time = self._sat_time + self.sample_time_s if p.saturated else 0.0
                     if self._sat_time * 1000.0 > self._overload_ms:

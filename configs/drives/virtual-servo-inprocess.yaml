@@ -12,3 +12,4 @@ drive:
   heartbeat_period_s: 0.1      # 0x1017 on the drive
   heartbeat_timeout_s: 0.5     # consumer: no heartbeat this long -> safety stop
   feedback_timeout_s: 0.5      # lockstep: wait this long for the cycle's TPDOs
+  sync_counter: true           # SYNC carries the CiA 301 counter: missed cycles are seen

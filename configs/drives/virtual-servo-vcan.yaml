@@ -12,3 +12,4 @@ drive:
   heartbeat_period_s: 0.1
   heartbeat_timeout_s: 0.5
   feedback_timeout_s: 0.5
+  sync_counter: true           # SYNC carries the CiA 301 counter: missed cycles are seen

@@ -77,8 +77,10 @@ def _with_drive(cfg, args):
 
     from hil.config import ConfigError, load_config
 
+    # --set keys below drive./plant. apply to the drive file too
+    overrides = [o for o in args.overrides if o.strip().startswith(("drive.", "plant."))]
     try:
-        drive_cfg = load_config(args.drive)
+        drive_cfg = load_config(args.drive, overrides)
     except ConfigError as exc:
         raise BadInput(str(exc)) from None
     return dataclasses.replace(cfg, drive=drive_cfg.drive, plant=drive_cfg.plant)

@@ -266,6 +266,9 @@ class Session:
             wall = time.perf_counter() - wall0
             if realtime:
                 gc.enable()
+                from hil.rtsched import restore
+
+                restore()
             self._shutdown(last_f, outcome)
             if old_handlers:
                 for s, h in old_handlers.items():
@@ -312,10 +315,20 @@ class Session:
                         "estimator": est, "reaction_force": rfob, "timing": timing,
                         "link": self.link.stats(), "realtime_warnings": rt_warnings,
                         "fallback_to_cdob": bool(self.core.fallback_active),
+                        "drive_stats": self._drive_stats(),
                         "finished_unix": time.time()})
         summary.update({k: m[k] for k in ("tracking_rms_m", "tracking_rms_shifted_m",
                                           "max_abs_x_m", "cycles", "sample_time_s", "wall_s")})
         return summary
+
+
+    def _drive_stats(self) -> dict:
+        """The backend's own counters (CAN cycles/late TPDOs, serial CRC errors, ...)."""
+        d = self.drive
+        if hasattr(d, "link_stats"):
+            return dict(d.link_stats())
+        stats = getattr(d, "stats", None)
+        return dict(stats) if isinstance(stats, dict) else {}
 
 
 class _Progress:

@@ -46,7 +46,6 @@ force = per mille x rated_force_N / 1000 [N]; contact force (0x2001) mN / 1000 [
 from __future__ import annotations
 
 import logging
-import math
 import struct
 import time
 from binascii import crc_hqx
@@ -138,8 +137,8 @@ class SerialDrive(Drive):
         super().__init__(sample_time_s, force_limit_N)
         port = str(port)
         if port.strip().lower() == "pty":
-            raise ValueError("drive.port: 'pty' tells the virtual servo to create a pty; the master "
-                             "opens the path the servo prints: --set drive.port=/dev/pts/N")
+            raise ValueError("drive.port: 'pty' tells the virtual servo to create a pty; the "
+                             "master opens the path the servo prints: --set drive.port=/dev/pts/N")
         if port.startswith("socket://") and port.rstrip("/").endswith(":0"):
             raise ValueError(f"drive.port {port!r}: port 0 lets the virtual servo pick a free "
                              f"port; the master opens the one it prints (servo listening on ...)")
@@ -232,7 +231,8 @@ class SerialDrive(Drive):
                                f"{self._ser.write_timeout} s)") from None
         except (serial.SerialException, OSError) as exc:
             self._dead = True
-            raise DriveTimeout(f"{self.where}: drive stopped answering (write failed: {exc})") from None
+            raise DriveTimeout(f"{self.where}: drive stopped answering (write failed: "
+                               f"{exc})") from None
         self.stats["bytes_tx"] += len(data)
 
     def _read(self, want: int, remaining: float) -> bytes:
@@ -247,7 +247,8 @@ class SerialDrive(Drive):
             data = ser.read(want)
         except (serial.SerialException, OSError) as exc:
             self._dead = True
-            raise DriveTimeout(f"{self.where}: drive stopped answering (read failed: {exc})") from None
+            raise DriveTimeout(f"{self.where}: drive stopped answering (read failed: "
+                               f"{exc})") from None
         finally:
             if short:
                 try:
@@ -348,8 +349,8 @@ class SerialDrive(Drive):
         r = self._param(P.ParamWrite(index, subindex, struct.pack(fmt, value)),
                         P.ParamWriteReply, "PARAM_WRITE")
         if r.abort_code:
-            raise DriveError(f"{self.where}: writing 0x{index:04X}:{subindex:02X} = {value} refused: "
-                             f"{abort_text(r.abort_code)}{why}")
+            raise DriveError(f"{self.where}: writing 0x{index:04X}:{subindex:02X} = {value} "
+                             f"refused: {abort_text(r.abort_code)}{why}")
 
     # -- hooks -------------------------------------------------------------------------------
     def _open(self) -> None:
@@ -424,12 +425,15 @@ class SerialDrive(Drive):
         self.write_param(0x6060, 0, "<b", Mode.CST, " (cyclic synchronous torque, mode 10)")
         shown = self.read_param(0x6061, 0, "<b", missing_ok=True)
         if shown is not None and shown != Mode.CST:
-            raise DriveError(f"{self.where}: mode display 0x6061 = {shown} after writing 0x6060 = 10")
+            raise DriveError(f"{self.where}: mode display 0x6061 = {shown} after writing "
+                             f"0x6060 = 10")
         rated_mN = self.read_param(0x6076, 0, "<I", missing_ok=True)
-        if rated_mN is not None and abs(rated_mN - self.rated_force_N * 1000.0) > 0.5 + 1e-3 * rated_mN:
+        expected_mN = self.rated_force_N * 1000.0
+        if rated_mN is not None and abs(rated_mN - expected_mN) > 0.5 + 1e-3 * rated_mN:
             raise DriveError(f"{self.where}: the drive's rated force 0x6076 is {rated_mN} mN but "
                              f"drive.rated_force_N is {self.rated_force_N} N; set "
-                             f"drive.rated_force_N: {rated_mN / 1000.0:g} (forces are per mille of it)")
+                             f"drive.rated_force_N: {rated_mN / 1000.0:g} (forces are per mille "
+                             f"of it)")
         max_pm = self.read_param(0x6072, 0, "<H", missing_ok=True)
         self.max_torque_pm = min(int(max_pm), _I16) if max_pm else 1000
 

@@ -533,11 +533,20 @@ def load_config(source: str | os.PathLike | dict, overrides: list[str] | tuple[s
         data = _as_sourcemap(source, Origin("<dict>"))
     else:
         data = _read_with_includes(Path(source))
+    overridden = []
     for text in overrides:
         parts, value = parse_override(text)
         _apply_override(data, parts, value)
+        overridden.append(".".join(parts))
     cfg = build(RunConfig, data)
-    validate(cfg, lambda key: _origin_for(data, key))
+
+    def origin_of(key: str) -> Origin | None:
+        # a check on a section that a --set changed below it points at --set
+        if any(o == key or o.startswith(key + ".") for o in overridden):
+            return Origin("--set")
+        return _origin_for(data, key)
+
+    validate(cfg, origin_of)
     return cfg
 
 

@@ -194,7 +194,8 @@ def _raw_frame(wire_version: int, mtype: int, payload: bytes, seq: int = 0) -> b
 
 
 def test_garbage_mid_run_is_counted_and_the_session_continues(servo, make_drive, tmp_path):
-    c = scenario_cfg("duration_s=1.0", "drive.feedback_timeout_s=0.2", "drive.heartbeat_timeout_s=2.0")
+    c = scenario_cfg("duration_s=1.0", "drive.feedback_timeout_s=0.2",
+                     "drive.heartbeat_timeout_s=2.0")
     d = make_drive(servo.url, c, cls=HookedDrive)
     bad_crc = bytearray(P.encode(P.Heartbeat(5, 100), 9))
     bad_crc[6] ^= 0x01  # a payload byte, still non-zero: COBS fine, CRC wrong

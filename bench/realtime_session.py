@@ -42,7 +42,11 @@ def main(argv=None) -> int:
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
     rt = [f"realtime.priority={args.priority}", f"realtime.cpu={args.cpu}",
           f"realtime.lock_memory={'true' if args.lock_memory else 'false'}"]
-    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as (_, port):
+    servo_rt = []
+    if args.priority:  # the servo process (and its hub thread) gets the other CPU
+        servo_rt = ["--set", f"realtime.priority={max(1, args.priority - 10)}",
+                    "--set", f"realtime.cpu={0 if args.cpu == 1 else -1}"]
+    with servo_process("configs/drives/virtual-servo-hub.yaml", *servo_rt, hub=True) as (_, port):
         base = load_config(scenario_path("thesis7-self-correcting-sine"),
                            [f"duration_s={args.seconds}", "clock=realtime", *rt])
         d = load_config(f"{ROOT}/configs/drives/virtual-servo-hub.yaml",

@@ -7,7 +7,8 @@ then, at a 1 ms cycle:
 * a whole session: the self-correcting scenario (thesis 7, estimator and recording included).
 
 Each case runs ``--repeat`` times; the table gives the best and median ratio of simulated to
-wall time. Target: >= 5x real time over the pty.
+wall time. Target: >= 5x real time over the pty. The round trips per second of a bare pty echo
+(no Python work) are printed first: the host's ceiling (the VM's pty latency varies 2x).
 
     python bench/serial_cycles.py [--repeat 3] [--seconds 10]
 """
@@ -64,6 +65,39 @@ def stop_servo(proc: subprocess.Popen) -> None:
         proc.kill()
         proc.wait(5)
     proc.stdout.close()
+
+
+def pty_ceiling(n: int = 5000) -> float:
+    """Round trips per second of a bare pty echo (31 bytes out, 33 back) between two processes:
+    what this host allows at all, for reading the table."""
+    import select
+    import tty
+
+    m, s = os.openpty()
+    tty.setraw(m)
+    tty.setraw(s)
+    pid = os.fork()
+    if pid == 0:  # child: echo 33 bytes per chunk received
+        try:
+            os.close(s)
+            while os.read(m, 4096):
+                os.write(m, b"x" * 33)
+        finally:
+            os._exit(0)
+    os.close(m)
+    try:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            os.write(s, b"y" * 31)
+            got = 0
+            while got < 33:
+                select.select([s], [], [], 1.0)
+                got += len(os.read(s, 33 - got))
+        return n / (time.perf_counter() - t0)
+    finally:
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+        os.close(s)
 
 
 def drive_cycles(cfg, url: str, seconds: float) -> tuple[float, dict]:
@@ -133,8 +167,11 @@ def main(argv=None) -> int:
                              verdict(ok) if gate else ""])
         finally:
             stop_servo(proc)
+    ceiling = pty_ceiling()
     print(f"serial lockstep at 1 kHz, {args.seconds:g} s simulated per run, "
           f"best of {args.repeat}, servo in its own process")
+    print(f"(this host: a bare pty echo between two processes does {ceiling:,.0f} round trips/s "
+          f"= {ceiling / 1000:.1f}x at 1 kHz, the ceiling of any serial lockstep here)")
     print(table(rows, ["case", "best sim/wall", "median", "target", ""]))
     print("link counters over all runs: " + ", ".join(f"{k} {v}" for k, v in errors.items()))
     return 0 if ok_all else 1

@@ -46,6 +46,8 @@ force = per mille x rated_force_N / 1000 [N]; contact force (0x2001) mN / 1000 [
 from __future__ import annotations
 
 import logging
+import os
+import select
 import struct
 import time
 from binascii import crc_hqx
@@ -89,6 +91,7 @@ _T_SYNC = int(P.MsgType.SYNC)
 _T_CMD = int(P.MsgType.CYCLE_COMMAND)
 _I16 = 0x7FFF
 _OE_MASK, _OE_VALUE = 0x6F, 0x27  # statusword: OPERATION ENABLED
+_select = select.select
 
 
 def abort_text(code: int) -> str:
@@ -164,6 +167,7 @@ class SerialDrive(Drive):
         self.max_torque_pm = 1000
         self.last_emcy = 0
         self._ser = None
+        self._fd: int | None = None
         self._dec = P.StreamDecoder()
         self._queue: deque = deque()
         self._seq = 0
@@ -223,8 +227,17 @@ class SerialDrive(Drive):
     def _write(self, data: bytes) -> None:
         import serial
 
+        fd = self._fd
         try:
-            self._ser.write(data)
+            if fd is not None:  # tty / pty: one write(2), pyserial's select only if it is full
+                try:
+                    n = os.write(fd, data)
+                except BlockingIOError:
+                    n = 0
+                if n < len(data):
+                    self._ser.write(data[n:])
+            else:
+                self._ser.write(data)
         except serial.SerialTimeoutException:
             self._dead = True
             raise DriveTimeout(f"{self.where}: drive stopped answering (write blocked for "
@@ -236,7 +249,32 @@ class SerialDrive(Drive):
         self.stats["bytes_tx"] += len(data)
 
     def _read(self, want: int, remaining: float) -> bytes:
-        """Up to ``want`` bytes, waiting at most ``remaining`` [s] (less than one port timeout)."""
+        """What arrived (tty/pty: all that is there; else up to ``want`` bytes), waiting at most
+        ``remaining`` [s]; the frames completed go to the queue."""
+        fd = self._fd
+        if fd is not None:
+            try:
+                if not _select((fd,), (), (), remaining)[0]:
+                    return b""
+                data = os.read(fd, 4096)
+            except BlockingIOError:
+                return b""
+            except OSError as exc:
+                self._dead = True
+                raise DriveTimeout(f"{self.where}: drive stopped answering (read failed: "
+                                   f"{exc})") from None
+            if not data:
+                self._dead = True
+                raise DriveTimeout(f"{self.where}: drive stopped answering (port reports end of "
+                                   f"file: device gone)")
+        else:
+            data = self._read_port(want, remaining)
+        if data:
+            self.stats["bytes_rx"] += len(data)
+            self._queue.extend(self._dec.feed(data))
+        return data
+
+    def _read_port(self, want: int, remaining: float) -> bytes:
         import serial
 
         ser = self._ser
@@ -244,7 +282,7 @@ class SerialDrive(Drive):
         try:
             if short:
                 ser.timeout = remaining
-            data = ser.read(want)
+            return ser.read(want)
         except (serial.SerialException, OSError) as exc:
             self._dead = True
             raise DriveTimeout(f"{self.where}: drive stopped answering (read failed: "
@@ -255,12 +293,10 @@ class SerialDrive(Drive):
                     ser.timeout = self._read_timeout
                 except Exception:  # noqa: BLE001 - port already gone; the read reported it
                     pass
-        if data:
-            self.stats["bytes_rx"] += len(data)
-            self._queue.extend(self._dec.feed(data))
-        return data
 
     def _waiting(self) -> int:
+        if self._fd is not None:
+            return 0  # _read takes all there is
         try:
             return self._ser.in_waiting
         except Exception:  # noqa: BLE001 - the read that follows reports a dead port
@@ -364,6 +400,10 @@ class SerialDrive(Drive):
                 write_timeout=max(0.2, 2.0 * self.feedback_timeout_s))
         except (serial.SerialException, OSError, ValueError) as exc:
             raise DriveError(f"{self.where}: cannot open the port: {exc}") from None
+        # a POSIX tty/pty: the cyclic path reads and writes its descriptor directly
+        fd = getattr(self._ser, "fd", None)
+        self._fd = fd if type(self._ser).__module__ == "serial.serialposix" \
+            and isinstance(fd, int) else None
         sock = getattr(self._ser, "_socket", None)  # socket://: no Nagle delay on small frames
         if sock is not None:
             try:
@@ -606,7 +646,7 @@ class SerialDrive(Drive):
             return
         self._cyclic = False
         t_end = time.monotonic() + self.enable_timeout_s
-        fb = self._exchange(Cw.DISABLE_VOLTAGE)
+        self._exchange(Cw.DISABLE_VOLTAGE)  # bit 7 low first: the reset acts on its rising edge
         while True:
             fb = self._exchange(Cw.FAULT_RESET)
             if fb is not None and state_from_statusword(fb.statusword) not in (
@@ -624,6 +664,7 @@ class SerialDrive(Drive):
 
     def _release(self) -> None:
         ser, self._ser = self._ser, None
+        self._fd = None
         if ser is not None:
             try:
                 ser.close()

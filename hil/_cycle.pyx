@@ -287,7 +287,13 @@ cdef class LoopCore:
         if k >= self.n:
             raise IndexError("cycle beyond the configured duration")
         # 1. robot side: measure, send feedback with the echo of the command applied last period
-        robot.measure(x)
+        #    (stale feedback is not a measurement: the observers hold, the next difference
+        #    spans the gap)
+        if fresh:
+            robot.measure(x)
+        else:
+            robot.gap += 1
+            x = robot.x_prev
         fb[0] = x
         fb[1] = robot.v
         fb[2] = robot.f_ext_est

@@ -280,8 +280,17 @@ def test_emcy_raises_drive_fault_and_enable_resets_it(servo, make_drive):
             d.command(0.0)
     assert ei.value.error_code == 0x2310 and "EMCY 0x2310" in str(ei.value)
     assert servo.state is State.FAULT
+    d.fault_reset()  # controlword 0x00 then 0x80
+    assert servo.state is State.SWITCH_ON_DISABLED and servo.error_code == 0
+    d.enable()
+    assert d.sample().fresh
+    servo.inject_fault(0x8611)
+    with pytest.raises(DriveFault, match="0x8611"):
+        for _ in range(2000):
+            d.sample()
+            d.command(0.0)
     d.disable()
-    d.enable()  # fault reset (0x00 then 0x80), then 0x06 0x07 0x0F
+    d.enable()  # in FAULT: enable resets it (0x00, 0x80), then 0x06 0x07 0x0F
     assert servo.state is State.OPERATION_ENABLED and servo.error_code == 0
     assert d.sample().fresh
 

@@ -1,13 +1,16 @@
 """End to end over a pty with the virtual servo in its own process (``hil servo``).
 
 The scenario is the self-correcting Smith predictor under a sinusoidal round trip (thesis 7),
-shortened to 4 s. The serial run is compared with the direct backend on the same config and seed:
-it equals, to float rounding, a direct run whose forces are rounded to the per-mille grid (the only
-difference the serial link makes), and stays close to the plain direct run.
+shortened to 4 s, run in-process and then through ``hil run --drive ... --set drive.port=PTY``
+against the same servo process. The serial run is compared with the direct backend on the same
+config and seed: it equals, to float rounding, a direct run whose forces are rounded to the
+per-mille grid (the only difference the serial link makes), and stays close to the plain direct
+run.
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import selectors
 import subprocess
@@ -80,6 +83,15 @@ def test_self_correcting_scenario_over_a_pty_matches_direct(tmp_path):
                           drive_kwargs={"port": pty_path})
         r = session.run()
         link = session.drive.link_stats()
+        # the same through the CLI, as a user runs it (a second master on the same pty)
+        cli_out = tmp_path / "cli"
+        cmd = [str(HIL) if HIL.exists() else sys.executable] + ([] if HIL.exists() else
+                                                              ["-m", "hil.cli.main"])
+        cmd += ["run", str(SCENARIO), "--drive", str(DRIVE_YAML), "--set", f"drive.port={pty_path}",
+                "--out", str(cli_out), "--no-plots", "--quiet"]
+        for o in OVERRIDES:
+            cmd += ["--set", o]
+        cli = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
     finally:
         proc.terminate()
         try:
@@ -95,6 +107,13 @@ def test_self_correcting_scenario_over_a_pty_matches_direct(tmp_path):
     assert link["framing_errors"] == 0 and link["late_commands"] == 0
     rms = r.summary["tracking_rms_m"]
     assert rms < 5e-3  # sane: the reference is a 10 mm sine; the direct run gives ~2.7 mm
+
+    assert cli.returncode == 0, cli.stdout + cli.stderr
+    meta = json.loads((cli_out / "run.json").read_text())
+    assert meta["outcome"] == "completed" and meta["drive"] == "serial"
+    assert meta["drive_stats"]["crc_errors"] == 0 and meta["drive_stats"]["cycles"] == base.cycles
+    # each session (HELLO) restarts the servo's plant: the same experiment, the same numbers
+    assert meta["tracking_rms_m"] == pytest.approx(rms, rel=1e-12)
 
     direct = Session(base, out_dir=tmp_path / "direct").run()
     pm = PerMilleDirect.from_config(base)

@@ -35,12 +35,14 @@ bias when disabled: over serial the state machine is walked with SYNCs, and the 
 cycles from moving the motor before the session starts.)
 
 Session and NMT: HELLO restarts the session (pre-operational, command back to controlword 0x0000
-= disable voltage, mode 0, target 0; tx ``seq`` restarts at 0) and is answered with HELLO_ACK even
-when the major version differs. The first SYNC after it makes the node operational; SYNC before
-any HELLO is ignored. HEARTBEAT every 0x1017 ms (boot-up once at start). SYNC watchdog: no SYNC
-for max(``sync_lost_periods`` x period, ``sync_lost_min_s``) while OPERATION ENABLED -> FAULT,
-EMCY 0x8130, pre-operational (the floor is generous: the host can pause 100+ ms). Faults send EMCY
-once; a fault reset (controlword bit 7 rising edge) sends EMCY 0x0000.
+= disable voltage, mode 0, target 0; tx ``seq`` restarts at 0; the plant back to its initial state
+unless ``reset_plant_on_hello`` is off, so every session against one servo process is the same
+experiment) and is answered with HELLO_ACK even when the major version differs. The first SYNC
+after it makes the node operational; SYNC before any HELLO is ignored. HEARTBEAT every 0x1017 ms
+(boot-up once at start). SYNC watchdog: no SYNC for max(``sync_lost_periods`` x period,
+``sync_lost_min_s``) while OPERATION ENABLED -> FAULT, EMCY 0x8130, pre-operational (the floor is
+generous: the host can pause 100+ ms). Faults send EMCY once; a fault reset (controlword bit 7
+rising edge) sends EMCY 0x0000.
 
 Object dictionary (PARAM_READ / PARAM_WRITE, little-endian as SDO): 0x1001 error register u8 ro,
 0x1006 cycle period u32 us rw (must equal the plant's period, or 0), 0x1017 heartbeat u16 ms rw,
@@ -280,7 +282,10 @@ class SerialServo:
     advanced one ``sample_time_s`` [s] per SYNC; rated_force_N: 0x6076, the per mille base [N];
     counts_per_m: encoder scaling [counts/m]; heartbeat_period_s: initial 0x1017 [s] (0 = off);
     sync_lost_periods, sync_lost_min_s: the SYNC watchdog (0 periods = off);
-    max_torque_pm: initial 0x6072 [per mille]; protocol_version: what HELLO_ACK reports.
+    max_torque_pm: initial 0x6072 [per mille]; protocol_version: what HELLO_ACK reports;
+    reset_plant_on_hello: every session (HELLO) starts the plant from its configured initial
+    state (time 0, noise re-seeded), so each run against one servo process is the same experiment
+    (False: the motor stays where the previous session left it, as a real one would).
 
     Run it with :meth:`start` (a thread) or :meth:`run` (the calling thread); :attr:`url` is what
     a master opens. Test hooks: :attr:`silent` (send nothing at all), :attr:`feedback_muted`
@@ -291,7 +296,8 @@ class SerialServo:
                  counts_per_m: float, *, heartbeat_period_s: float = 0.1,
                  sync_lost_periods: int = 100, sync_lost_min_s: float = 0.5,
                  max_torque_pm: int = 1000, identity: dict | None = None,
-                 protocol_version: int = P.PROTOCOL_VERSION) -> None:
+                 protocol_version: int = P.PROTOCOL_VERSION,
+                 reset_plant_on_hello: bool = True) -> None:
         if not sample_time_s > 0 or not rated_force_N > 0 or not counts_per_m > 0:
             raise ValueError("sample_time_s, rated_force_N and counts_per_m must be > 0")
         self.transport = transport
@@ -303,6 +309,7 @@ class SerialServo:
         self.sync_lost_min_s = float(sync_lost_min_s)
         self.identity = dict(IDENTITY, **(identity or {}))
         self.protocol_version = int(protocol_version)
+        self.reset_plant_on_hello = bool(reset_plant_on_hello)
         self.silent = False
         self.feedback_muted = False
         self.heartbeat_enabled = True
@@ -327,6 +334,8 @@ class SerialServo:
         self._next_hb = now
         self._garbage: deque = deque()
         self._inbox: deque = deque()
+        self._due = 0.0  # next heartbeat / watchdog check (monotonic s)
+        self._fds_stale = True
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         self._stop = threading.Event()
@@ -455,12 +464,16 @@ class SerialServo:
         wake = self._wake_r
         sel = select.select
         mono = time.monotonic
+        fds = None
         while not stop.is_set():
-            timeout = self._timers(mono())
-            fds = tr.fds()
-            fds.append(wake)
+            now = mono()
+            if now >= self._due:
+                self._due = now + self._timers(now)
+            if fds is None or self._fds_stale:
+                self._fds_stale = False
+                fds = tr.fds() + [wake]
             try:
-                ready, _, _ = sel(fds, [], [], timeout)
+                ready, _, _ = sel(fds, [], [], self._due - now)
             except InterruptedError:
                 continue
             for fd in ready:
@@ -478,8 +491,8 @@ class SerialServo:
                         self._dispatch(seq, msg)
 
     def _timers(self, now: float) -> float:
-        """Heartbeat and SYNC watchdog; returns the select timeout [s]."""
-        wait = 0.05
+        """Heartbeat and SYNC watchdog; returns the time to the next check [s]."""
+        wait = 0.02
         hb_s = self._hb_ms / 1000.0
         if hb_s > 0:
             if now >= self._next_hb:
@@ -516,12 +529,14 @@ class SerialServo:
         self._next_hb = time.monotonic() + self._hb_ms / 1000.0
 
     def _on_connect(self) -> None:
+        self._fds_stale = True
         self._dec = P.StreamDecoder()
         self._session = False
         self._nmt = P.NmtState.PRE_OPERATIONAL
         self._tx(b"\x00")
 
     def _on_disconnect(self) -> None:
+        self._fds_stale = True
         self._session = False
         if self._nmt == P.NmtState.OPERATIONAL:
             self._nmt = P.NmtState.PRE_OPERATIONAL
@@ -554,6 +569,8 @@ class SerialServo:
         self._target = self._offset = 0
         self._echo = seq
         self._seq = 0
+        if self.reset_plant_on_hello:
+            self.plant.reset()
         if msg.protocol_version >> 8 != P.PROTOCOL_VERSION >> 8:
             log.warning("serial servo: master speaks protocol 0x%04X", msg.protocol_version)
         i = self.identity
@@ -680,6 +697,7 @@ class SerialServo:
         def set_hb(v: int) -> None:
             self._hb_ms = v
             self._next_hb = time.monotonic() + v / 1000.0
+            self._due = 0.0
 
         def set_mode(v: int) -> None:
             if v not in (Mode.NO_MODE, Mode.CST):

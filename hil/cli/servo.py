@@ -16,6 +16,12 @@ def register(sub) -> None:
 def run(args) -> int:
     cfg = load(args)
     kind = cfg.drive.kind
+    rt = cfg.realtime
+    if rt.priority or rt.cpu >= 0 or rt.lock_memory:
+        from hil.rtsched import apply_realtime_settings
+
+        for warning in apply_realtime_settings(rt.priority, rt.cpu, rt.lock_memory):
+            print(f"warning: {warning}", flush=True)
     if kind == "canopen":
         from virtual_servo.canopen_node import run_servo
 

@@ -36,6 +36,9 @@ def main(argv=None) -> int:
                     help="SCHED_FIFO priority (default 80 as root, else 0)")
     ap.add_argument("--cpu", type=int, default=1 if root else -1)
     ap.add_argument("--lock-memory", action=argparse.BooleanOptionalAction, default=root)
+    ap.add_argument("--delay-source", default="fused", choices=("correlation", "echo", "fused"),
+                    help="fused (default): the echo measures the round trip exactly across the "
+                         "VM's 100 ms stalls, the correlation estimate fills in without it")
     ap.add_argument("--json", help="write the numbers here")
     args = ap.parse_args(argv)
     # python-can's socketcand client warns whenever a read splits a frame: routine, harmless
@@ -48,7 +51,8 @@ def main(argv=None) -> int:
                     "--set", f"realtime.cpu={0 if args.cpu == 1 else -1}"]
     with servo_process("configs/drives/virtual-servo-hub.yaml", *servo_rt, hub=True) as (_, port):
         base = load_config(scenario_path("thesis7-self-correcting-sine"),
-                           [f"duration_s={args.seconds}", "clock=realtime", *rt])
+                           [f"duration_s={args.seconds}", "clock=realtime",
+                            f"controller.delay_source={args.delay_source}", *rt])
         d = load_config(f"{ROOT}/configs/drives/virtual-servo-hub.yaml",
                         [f"drive.bus.options.port={port}", "drive.feedback_timeout_s=0.0008"])
         cfg = dataclasses.replace(base, drive=d.drive, plant=d.plant)

@@ -6,6 +6,7 @@ a = g Ts / (1 + g Ts), with the cutoff g in rad/s. Units are SI (m, s, N, kg).
 """
 from libc.math cimport sin, floor, M_PI, isfinite, sqrt, log, cos
 from libc.stdint cimport uint64_t
+from estimator_cy._rng cimport gauss
 import numpy as np
 
 KIND_NONE = 0
@@ -19,20 +20,6 @@ KINDS = {"none": KIND_NONE, "smith": KIND_SMITH, "cdob": KIND_CDOB,
 cpdef double lpf_coefficient(double cutoff_rad_s, double ts):
     """The low-pass coefficient a = g Ts / (1 + g Ts) for cutoff g [rad/s] and period Ts [s]."""
     return cutoff_rad_s * ts / (1.0 + cutoff_rad_s * ts)
-
-
-cdef inline uint64_t _splitmix64(uint64_t* s) noexcept nogil:
-    s[0] += <uint64_t>0x9E3779B97F4A7C15
-    cdef uint64_t z = s[0]
-    z = (z ^ (z >> 30)) * <uint64_t>0xBF58476D1CE4E5B9
-    z = (z ^ (z >> 27)) * <uint64_t>0x94D049BB133111EB
-    return z ^ (z >> 31)
-
-
-cdef inline double _gauss(uint64_t* s) noexcept nogil:
-    cdef double u1 = ((_splitmix64(s) >> 11) + 0.5) * (1.0 / 9007199254740992.0)
-    cdef double u2 = ((_splitmix64(s) >> 11) + 0.5) * (1.0 / 9007199254740992.0)
-    return sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2)
 
 
 cdef class LowPass:
@@ -257,7 +244,7 @@ cdef class MasterSide:
         self.u = self.mn * (self.kp * (x_ref - self.x_pred) + self.kv * (v_ref - self.v_pred))
         if self.dither_std > 0.0:
             # Persistent excitation for the delay estimator: a small seeded white force.
-            self.dither = self.dither_std * _gauss(&self.rng)
+            self.dither = self.dither_std * gauss(&self.rng)
             self.u += self.dither
         if not isfinite(self.u):
             self.u = 0.0

@@ -18,6 +18,7 @@ one row of the record buffer (columns in :data:`COLUMNS`).
 from libc.math cimport sqrt, log, cos, fabs, NAN, isfinite, M_PI
 from libc.stdint cimport uint64_t, int64_t
 from estimator_cy._control cimport RobotSide, MasterSide, DelayShaper
+from estimator_cy._rng cimport gauss, uniform
 import numpy as np
 
 COLUMNS = ("t", "x_ref", "v_ref", "x", "v", "x_fb", "x_pred", "u", "u_f", "y_f", "d_cdob",
@@ -66,18 +67,6 @@ STOP_REASONS = {STOP_POSITION: "soft_position_limit", STOP_FOLLOWING: "following
                 STOP_FORCE: "force_limit", STOP_CONFIDENCE: "low_estimator_confidence"}
 
 
-cdef inline uint64_t _splitmix64(uint64_t* s) noexcept nogil:
-    s[0] += <uint64_t>0x9E3779B97F4A7C15
-    cdef uint64_t z = s[0]
-    z = (z ^ (z >> 30)) * <uint64_t>0xBF58476D1CE4E5B9
-    z = (z ^ (z >> 27)) * <uint64_t>0x94D049BB133111EB
-    return z ^ (z >> 31)
-
-
-cdef inline double _uniform(uint64_t* s) noexcept nogil:
-    return ((_splitmix64(s) >> 11) + 0.5) * (1.0 / 9007199254740992.0)
-
-
 cdef class DelayLine:
     """One direction of the emulated network: packets of ``width`` doubles.
 
@@ -116,15 +105,13 @@ cdef class DelayLine:
 
     cdef void push(self, int64_t seq, double t, double delay, double* values) noexcept nogil:
         cdef Py_ssize_t i, j
-        cdef double u1, u2, arr
+        cdef double arr
         self.sent += 1
-        if self.loss > 0.0 and _uniform(&self.rng) < self.loss:
+        if self.loss > 0.0 and uniform(&self.rng) < self.loss:
             self.lost += 1
             return
         if self.jitter > 0.0:
-            u1 = _uniform(&self.rng)
-            u2 = _uniform(&self.rng)
-            delay += self.jitter * sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2)
+            delay += self.jitter * gauss(&self.rng)
             if delay < 0.0:
                 delay = 0.0
         arr = t + delay

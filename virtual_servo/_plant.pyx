@@ -9,24 +9,7 @@ value at the start of the sub-step.
 """
 from libc.math cimport sin, exp, fabs, floor, sqrt, log, cos, M_PI, isfinite
 from libc.stdint cimport uint64_t, int64_t
-
-
-cdef inline uint64_t _splitmix64(uint64_t* s) nogil:
-    s[0] += <uint64_t>0x9E3779B97F4A7C15
-    cdef uint64_t z = s[0]
-    z = (z ^ (z >> 30)) * <uint64_t>0xBF58476D1CE4E5B9
-    z = (z ^ (z >> 27)) * <uint64_t>0x94D049BB133111EB
-    return z ^ (z >> 31)
-
-
-cdef inline double _uniform(uint64_t* s) nogil:
-    return ((_splitmix64(s) >> 11) + 0.5) * (1.0 / 9007199254740992.0)
-
-
-cdef inline double _gauss(uint64_t* s) nogil:
-    cdef double u1 = _uniform(s)
-    cdef double u2 = _uniform(s)
-    return sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2)
+from estimator_cy._rng cimport gauss
 
 
 cdef class Plant:
@@ -135,7 +118,7 @@ cdef class Plant:
             f = -self.force_limit
         self.applied_force = f
         if self.force_noise_std > 0.0:
-            noise = self.force_noise_std * _gauss(&self._rng)
+            noise = self.force_noise_std * gauss(&self._rng)
         for i in range(self.substeps):
             fb = self._bias(self.x)
             fc = self._contact(self.x, self.v)

@@ -435,7 +435,8 @@ def _as_sourcemap(value: Any, origin: Origin) -> SourceMap:
     return out
 
 
-def _read_with_includes(path: Path, chain: tuple[Path, ...] = ()) -> SourceMap:
+def _read_with_includes(path: Path, chain: tuple[Path, ...] = (),
+                        replace_includes: Path | None = None) -> SourceMap:
     path = path.resolve()
     try:
         data = load_yaml_file(path)
@@ -455,6 +456,9 @@ def _read_with_includes(path: Path, chain: tuple[Path, ...] = ()) -> SourceMap:
         includes = [includes]
     if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
         raise ConfigError("must be a path or a list of paths", "include", inc_origin)
+    if replace_includes is not None:
+        includes = [str(Path(replace_includes).resolve())]
+        inc_origin = Origin("--drive")
     merged = SourceMap(origin=data.origin)
     for inc in includes:
         inc_path = (path.parent / inc)
@@ -527,12 +531,18 @@ def _origin_for(data: SourceMap, dotted: str) -> Origin | None:
     return origin
 
 
-def load_config(source: str | os.PathLike | dict, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
-    """Load a scenario/drive YAML file (or a mapping) with includes and ``--set`` overrides."""
+def load_config(source: str | os.PathLike | dict, overrides: list[str] | tuple[str, ...] = (),
+                drive_file: str | os.PathLike | None = None) -> RunConfig:
+    """Load a scenario/drive YAML file (or a mapping) with includes and ``--set`` overrides.
+
+    ``drive_file`` (``hil run --drive``) replaces the scenario's own ``include:`` list: the
+    drive, plant, robot and safety sections come from that file, and the scenario's own keys
+    (a contact object, say) still apply on top.
+    """
     if isinstance(source, dict):
         data = _as_sourcemap(source, Origin("<dict>"))
     else:
-        data = _read_with_includes(Path(source))
+        data = _read_with_includes(Path(source), replace_includes=drive_file)
     overridden = []
     for text in overrides:
         parts, value = parse_override(text)

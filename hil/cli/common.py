@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from hil.config import ConfigError, RunConfig, load_config
 from hil.scenarios import resolve
@@ -23,13 +24,16 @@ def add_config_args(p: argparse.ArgumentParser, what: str = "SCENARIO|FILE") -> 
                    help="override a config key, e.g. --set controller.kp=400 (repeatable)")
 
 
-def load(args: argparse.Namespace, extra: list[str] | None = None) -> RunConfig:
+def load(args: argparse.Namespace, extra: list[str] | None = None,
+         drive_file: str | None = None) -> RunConfig:
     try:
         path = resolve(args.config)
     except FileNotFoundError as exc:
         raise BadInput(str(exc)) from None
+    if drive_file is not None and not Path(drive_file).is_file():
+        raise BadInput(f"--drive: file not found: {drive_file}")
     try:
-        return load_config(path, list(args.overrides) + list(extra or []))
+        return load_config(path, list(args.overrides) + list(extra or []), drive_file=drive_file)
     except ConfigError as exc:
         raise BadInput(str(exc)) from None
 

@@ -24,9 +24,7 @@ def run(args) -> int:
     from hil.session import Session
 
     extra = ["clock=realtime"] if args.realtime else []
-    cfg = load(args, extra)
-    if args.drive:
-        cfg = _with_drive(cfg, args)
+    cfg = load(args, extra, drive_file=args.drive)
     out = Path(args.out) if args.out else Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     kwargs = {}
     if args.can_log:
@@ -70,17 +68,3 @@ def run(args) -> int:
         return EXIT_SAFETY
     return result.exit_code
 
-
-def _with_drive(cfg, args):
-    """Replace the scenario's drive and plant sections by those of a drive YAML."""
-    import dataclasses
-
-    from hil.config import ConfigError, load_config
-
-    # --set keys below drive./plant. apply to the drive file too
-    overrides = [o for o in args.overrides if o.strip().startswith(("drive.", "plant."))]
-    try:
-        drive_cfg = load_config(args.drive, overrides)
-    except ConfigError as exc:
-        raise BadInput(str(exc)) from None
-    return dataclasses.replace(cfg, drive=drive_cfg.drive, plant=drive_cfg.plant)

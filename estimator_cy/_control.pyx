@@ -79,9 +79,15 @@ cdef class RobotSide:
             model = self.rfob_bias + self.rfob_ripple * sin(2.0 * M_PI * x / self.rfob_period)
             self.z = -model
             self.f_prev = -model if self.dob_enabled else 0.0
-        # after missed cycles (gap) the difference spans 1 + gap periods
-        self.v += self.av * ((x - self.x_prev) / (self.ts * (1 + self.gap)) - self.v)
-        self.gap = 0
+        if self.gap > 0:
+            # after missed cycles the difference spans 1 + gap periods: take it as the
+            # velocity, and carry the disturbance estimate over the gap (the observer's
+            # Mn gd v term would read the velocity change as one period's acceleration)
+            self.v = (x - self.x_prev) / (self.ts * (1 + self.gap))
+            self.z = self.f_dis + c * self.v
+            self.gap = 0
+        else:
+            self.v += self.av * ((x - self.x_prev) / self.ts - self.v)
         self.x_prev = x
         self.z += self.ad * ((self.f_prev + c * self.v) - self.z)
         # f_dis = LPF(f - Mn a): minus the total disturbance, the force that cancels it.

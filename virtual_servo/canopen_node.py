@@ -34,7 +34,6 @@ plant's period (or 0): another value is refused, as the plant's step is fixed.
 from __future__ import annotations
 
 import logging
-import math
 import signal
 import sys
 import threading
@@ -46,7 +45,8 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from drivers import pdo_layout as L
-from drivers.cia402 import Cia402StateMachine, Mode, State
+from drivers.cia402 import Mode, State
+from virtual_servo.drive_core import DriveCoreView, ErrorClass, VirtualDriveCore
 
 log = logging.getLogger("virtual_servo.canopen")
 
@@ -59,16 +59,14 @@ ABORT_PDO_LENGTH = 0x06040042
 ABORT_DEVICE_STATE = 0x08000022
 ABORT_PARAM_INCOMPATIBLE = 0x06040043
 
-_I16 = (-0x8000, 0x7FFF)
-_I32 = (-0x80000000, 0x7FFFFFFF)
-
-
-def _clamp_int(x: float, lo_hi: tuple[int, int]) -> int:
-    if not math.isfinite(x):
-        return 0
-    v = int(round(x))
-    lo, hi = lo_hi
-    return lo if v < lo else (hi if v > hi else v)
+#: error register (0x1001) classes, first match wins (see VirtualDriveCore.error_register)
+ERROR_CLASSES: tuple[ErrorClass, ...] = (
+    (0xF000, (0x2000,), L.ERR_REG_CURRENT),
+    (0xFF00, (0x8100, 0x8200), L.ERR_REG_COMMUNICATION),
+    (0xFFFF, (L.EC_SYNC_LOST,), L.ERR_REG_COMMUNICATION),
+    (0xFF00, (0x8600,), L.ERR_REG_PROFILE),
+    (0xFF00, (0xFF00,), L.ERR_REG_MANUFACTURER),
+)
 
 
 class _Pdo:
@@ -100,7 +98,7 @@ class _Pdo:
         self.struct, self.objects = L.compile_map(self.entries[:self.count])
 
 
-class VirtualServoNode:
+class VirtualServoNode(DriveCoreView):
     """A CiA 402 CST drive around a :class:`virtual_servo.Plant`, on a python-can bus.
 
     bus: an open python-can bus (the caller owns it; :meth:`close` does not shut it down);
@@ -123,10 +121,6 @@ class VirtualServoNode:
             raise ValueError("sample_time_s, rated_force_N and counts_per_m must be > 0")
         self.bus = bus
         self.node_id = node_id
-        self.plant = plant
-        self.sample_time_s = float(sample_time_s)
-        self.rated_force_N = float(rated_force_N)
-        self.counts_per_m = float(counts_per_m)
         self.sync_lost_min_s = float(sync_lost_min_s)
         self._lock = threading.RLock()
         self._closed = False
@@ -144,22 +138,20 @@ class VirtualServoNode:
         self._network = canopen.Network(bus)  # no notifier: frames come from our listener
         self._network.add_node(self._od_node)
 
-        # drive state
-        self._sm = Cia402StateMachine()
-        self._sm.initialised()
-        self._mode = int(od[0x6060].default or 0)
-        self._target = 0
-        self._offset = 0
-        self._max_torque = int(od[0x6072].default)
-        self._cycle_us = int(round(self.sample_time_s * 1e6))
+        #: counters: syncs, steps, rpdo, tpdo, sdo, errors, emcy, rpdo_length_errors
+        self.stats = dict.fromkeys(("syncs", "steps", "rpdo", "tpdo", "sdo", "emcy", "errors",
+                                    "rpdo_length_errors", "send_errors"), 0)
+        # drive state (the plant drifts with zero motor force outside Operation Enabled)
+        self._core = core = VirtualDriveCore(
+            plant, sample_time_s, rated_force_N, counts_per_m,
+            mode=int(od[0x6060].default or 0), max_torque_pm=int(od[0x6072].default),
+            overload_ms=int(round(overload_time_s * 1000)), brake_when_disabled=False,
+            error_classes=ERROR_CLASSES, emcy=self._send_emcy, stats=self.stats, log=log,
+            name=f"node {node_id}", describe=L.emcy_meaning)
+        self._cycle_us = core.period_us()
         self._hb_ms = int(round(heartbeat_period_s * 1000))
         self._sync_lost_periods = int(sync_lost_periods)
-        self._overload_ms = int(round(overload_time_s * 1000))
-        self._first = True
         self._sync_counter = 0
-        self._sat_time = 0.0
-        self._last_sync = time.monotonic()
-        self._oe_since = self._last_sync
         self._nmt = L.HB_BOOTUP
         self._heartbeat_on = True
         self._rpdo = [self._pdo_from_od(od, 0x1400 + i, 0x1600 + i, i + 1)
@@ -167,11 +159,11 @@ class VirtualServoNode:
         self._tpdo = [self._pdo_from_od(od, 0x1800 + i, 0x1A00 + i, i + 1)
                       for i in range(4) if 0x1800 + i in od]
         self._rpdo_setters = {
-            (0x6040, 0): self._apply_controlword,
-            (0x6071, 0): self._set_target,
-            (0x60B2, 0): self._set_offset,
-            (0x6060, 0): self._set_mode,
-            (0x6072, 0): self._set_max_torque,
+            (0x6040, 0): core.apply_controlword,
+            (0x6071, 0): core.set_target,
+            (0x60B2, 0): core.set_offset,
+            (0x6060, 0): core.set_mode,
+            (0x6072, 0): core.set_max_torque,
         }
         self._rebuild_rpdo()
         self._cob_sync = L.COB_SYNC
@@ -179,9 +171,6 @@ class VirtualServoNode:
         self._cob_sdo = L.COB_SDO_RX + node_id
         self._cob_hb = L.COB_HEARTBEAT + node_id
         self._cob_emcy = L.COB_EMCY + node_id
-        #: counters: syncs, steps, rpdo, tpdo, sdo, errors, emcy, rpdo_length_errors
-        self.stats = dict.fromkeys(("syncs", "steps", "rpdo", "tpdo", "sdo", "emcy", "errors",
-                                    "rpdo_length_errors", "send_errors"), 0)
 
         # boot: boot-up frame, then PRE-OPERATIONAL with heartbeat
         self._send(self._cob_hb, L.heartbeat_payload(L.HB_BOOTUP))
@@ -197,29 +186,7 @@ class VirtualServoNode:
             self._notifier = can.Notifier(bus, [self._on_frame], timeout=0.05)
         log.info("virtual servo node %d up (%s)", node_id, bus.channel_info)
 
-    # -- public ---------------------------------------------------------------------------
-    @property
-    def state(self) -> State:
-        """CiA 402 power state."""
-        return self._sm.state
-
-    @property
-    def statusword(self) -> int:
-        return self._sm.statusword
-
-    @property
-    def error_code(self) -> int:
-        return self._sm.error_code
-
-    @property
-    def nmt_state(self) -> int:
-        """NMT state as the heartbeat reports it (0x05 OPERATIONAL, 0x7F PRE-OPERATIONAL, ...)."""
-        return self._nmt
-
-    @property
-    def mode(self) -> int:
-        return self._mode
-
+    # -- public (state, statusword, error_code, nmt_state, mode: DriveCoreView) --------------
     @property
     def heartbeat_enabled(self) -> bool:
         return self._heartbeat_on
@@ -232,7 +199,7 @@ class VirtualServoNode:
     def inject_fault(self, code: int = L.EC_FORCED) -> None:
         """Force the drive into FAULT with EMCY error code ``code``."""
         with self._lock:
-            self._fault(code)
+            self._core.fault(code)
 
     def close(self) -> None:
         """Stop the heartbeat/watchdog thread and the bus reader; the bus stays open."""
@@ -309,27 +276,10 @@ class VirtualServoNode:
             if last:
                 periods = (counter - last) % 240 or 240
             self._sync_counter = counter
-        now = time.monotonic()
-        self._last_sync = now
+        core = self._core
+        core.last_sync = time.monotonic()
         self.stats["syncs"] += 1
-        p = self.plant
-        running = (self._sm.state is State.OPERATION_ENABLED and self._mode == Mode.CST
-                   and self._nmt == L.HB_OPERATIONAL)
-        if running:
-            if self._first:
-                self._first = False
-            else:
-                force = self._force_N()
-                for _ in range(periods):
-                    p.step(force)
-                self.stats["steps"] += periods
-                if self._overload_ms > 0:
-                    self._sat_time = self._sat_time + self.sample_time_s if p.saturated else 0.0
-                    if self._sat_time * 1000.0 > self._overload_ms:
-                        self._fault(L.EC_OVERLOAD)
-        else:
-            p.step(0.0)
-            self.stats["steps"] += 1
+        core.sync_step(core.cst_enabled and self._nmt == L.HB_OPERATIONAL, periods)
         if self._nmt == L.HB_OPERATIONAL:
             vals = None
             for pdo in self._tpdo:
@@ -340,7 +290,7 @@ class VirtualServoNode:
                     continue
                 pdo.countdown = pdo.trans_type
                 if vals is None:
-                    vals = self._sample_values()
+                    vals = core.sample_values()
                 self._send(pdo.cob_id, pdo.struct.pack(*[vals[o] for o in pdo.objects]))
                 self.stats["tpdo"] += 1
 
@@ -356,10 +306,10 @@ class VirtualServoNode:
         elif cmd == L.NMT_PRE_OPERATIONAL:
             new = L.HB_PRE_OPERATIONAL
         elif cmd in (L.NMT_RESET_NODE, L.NMT_RESET_COMMUNICATION):
-            if old == L.HB_OPERATIONAL and self._sm.state is State.OPERATION_ENABLED:
-                self._fault(L.EC_COMMUNICATION)
+            if old == L.HB_OPERATIONAL and self._core.sm.state is State.OPERATION_ENABLED:
+                self._core.fault(L.EC_COMMUNICATION)
             if cmd == L.NMT_RESET_NODE:
-                self._reset_application()
+                self._core.reset_application()
             self._nmt = L.HB_BOOTUP
             self._send(self._cob_hb, L.heartbeat_payload(L.HB_BOOTUP))
             self._nmt = L.HB_PRE_OPERATIONAL
@@ -367,98 +317,25 @@ class VirtualServoNode:
         else:
             return
         self._nmt = new  # first: no EMCY once STOPPED
-        if old == L.HB_OPERATIONAL and new != old and self._sm.state is State.OPERATION_ENABLED:
-            self._fault(L.EC_COMMUNICATION)
+        if (old == L.HB_OPERATIONAL and new != old
+                and self._core.sm.state is State.OPERATION_ENABLED):
+            self._core.fault(L.EC_COMMUNICATION)
         if new == L.HB_OPERATIONAL and old != new:
             for pdo in self._tpdo:
                 pdo.countdown = pdo.trans_type
         log.debug("node %d: NMT %s -> %s", self.node_id, L.NMT_STATE_NAMES.get(old),
                   L.NMT_STATE_NAMES.get(new))
 
-    def _reset_application(self) -> None:
-        self._sm = Cia402StateMachine()
-        self._sm.initialised()
-        self._mode = 0
-        self._target = self._offset = 0
+    @property
+    def _overload_ms(self) -> int:
+        """0x2002 [ms] (0 = off), kept by the drive core."""
+        return self._core.overload_ms
 
-    # -- drive ------------------------------------------------------------------------------
-    def _force_N(self) -> float:
-        pm = self._target + self._offset
-        lim = self._max_torque
-        pm = lim if pm > lim else (-lim if pm < -lim else pm)
-        return pm * self.rated_force_N / 1000.0
-
-    def _apply_controlword(self, cw: int) -> None:
-        before = self._sm.state
-        after = self._sm.apply_controlword(cw)
-        if after is before:
-            return
-        if after is State.OPERATION_ENABLED:
-            self._first = True
-            self._sat_time = 0.0
-            self._oe_since = time.monotonic()
-        if before is State.FAULT:
-            self._send_emcy(L.EC_NO_ERROR, 0)
-        log.debug("node %d: %s -> %s (cw 0x%04X)", self.node_id, before.value, after.value, cw)
-
-    def _set_target(self, v: int) -> None:
-        self._target = int(v)
-
-    def _set_offset(self, v: int) -> None:
-        self._offset = int(v)
-
-    def _set_mode(self, v: int) -> None:
-        if v in (Mode.NO_MODE, Mode.CST):
-            self._mode = int(v)
-
-    def _set_max_torque(self, v: int) -> None:
-        self._max_torque = int(v)
-
-    def _fault(self, code: int) -> None:
-        if self._sm.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
-            return
-        self._sm.fault(code)
-        log.warning("node %d: fault 0x%04X (%s)", self.node_id, code, L.emcy_meaning(code))
-        self._send_emcy(code, self._error_register())
-
-    def _error_register(self) -> int:
-        code = self._sm.error_code
-        if self._sm.state is not State.FAULT or not code:
-            return 0
-        reg = L.ERR_REG_GENERIC
-        if code & 0xF000 == 0x2000:
-            reg |= L.ERR_REG_CURRENT
-        elif code & 0xFF00 in (0x8100, 0x8200) or code == L.EC_SYNC_LOST:
-            reg |= L.ERR_REG_COMMUNICATION
-        elif code & 0xFF00 == 0x8600:
-            reg |= L.ERR_REG_PROFILE
-        elif code & 0xFF00 == 0xFF00:
-            reg |= L.ERR_REG_MANUFACTURER
-        return reg
-
+    # -- drive (the logic is VirtualDriveCore's) ----------------------------------------------
     def _send_emcy(self, code: int, register: int) -> None:
         if self._nmt in (L.HB_PRE_OPERATIONAL, L.HB_OPERATIONAL):
             self._send(self._cob_emcy, L.pack_emcy(code, register))
             self.stats["emcy"] += 1
-
-    def _sample_values(self) -> dict:
-        """Every mappable object's value now, as the TPDOs carry it."""
-        p = self.plant
-        rated = self.rated_force_N
-        return {
-            (0x6041, 0): self._sm.statusword,
-            (0x6064, 0): _clamp_int(p.measured_position() * self.counts_per_m, _I32),
-            (0x6077, 0): _clamp_int(p.applied_force * 1000.0 / rated, _I16),
-            (0x606C, 0): _clamp_int(p.v * self.counts_per_m, _I32),
-            (0x603F, 0): self._sm.error_code,
-            (0x6061, 0): self._mode,
-            (0x2001, 0): _clamp_int(p.contact_force * 1000.0, _I32),
-            (0x6040, 0): self._sm.controlword,
-            (0x6060, 0): self._mode,
-            (0x6071, 0): self._target,
-            (0x60B2, 0): self._offset,
-            (0x6072, 0): self._max_torque,
-        }
 
     # -- heartbeat and SYNC watchdog ----------------------------------------------------------
     def _sync_timeout_s(self) -> float:
@@ -481,12 +358,13 @@ class VirtualServoNode:
                 next_hb = now + 0.02
             with self._lock:
                 t_out = self._sync_timeout_s()
-                if (t_out > 0 and self._sm.state is State.OPERATION_ENABLED
+                core = self._core
+                if (t_out > 0 and core.sm.state is State.OPERATION_ENABLED
                         and self._nmt == L.HB_OPERATIONAL
-                        and now - max(self._last_sync, self._oe_since) > t_out):
+                        and core.sync_silence_s(now) > t_out):
                     log.warning("node %d: no SYNC for %.3f s", self.node_id,
-                                now - max(self._last_sync, self._oe_since))
-                    self._fault(L.EC_SYNC_LOST)
+                                core.sync_silence_s(now))
+                    core.fault(L.EC_SYNC_LOST)
             wait = min(next_hb - time.monotonic(), 0.02)
             self._stop.wait(max(wait, 0.0005))
 
@@ -511,25 +389,25 @@ class VirtualServoNode:
         return None
 
     def _on_sdo_read(self, index: int, subindex: int, od, **_: object):
-        s = self._sm
+        core = self._core
         if index == 0x6041:
-            return s.statusword
+            return core.sm.statusword
         if index == 0x603F:
-            return s.error_code
+            return core.sm.error_code
         if index == 0x1001:
-            return self._error_register()
+            return core.error_register()
         if index in (0x6064, 0x6077, 0x606C, 0x2001, 0x6040, 0x6060, 0x6071, 0x60B2, 0x6072):
-            return self._sample_values()[(index, 0)]
+            return core.sample_values()[(index, 0)]
         if index == 0x6061:
-            return self._mode
+            return core.mode
         if index == 0x6076:
-            return int(round(self.rated_force_N * 1000.0))
+            return core.rated_force_mN()
         if index == 0x1006:
             return self._cycle_us
         if index == 0x1017:
             return self._hb_ms
         if index == 0x2002:
-            return self._overload_ms
+            return core.overload_ms
         if index == 0x2003:
             return self._sync_lost_periods
         found = self._pdo_of(index)
@@ -545,29 +423,31 @@ class VirtualServoNode:
 
     def _on_sdo_write(self, index: int, subindex: int, od, data: bytes, **_: object) -> None:
         value = od.decode_raw(data)
+        core = self._core
         if index == 0x6040:
-            self._apply_controlword(value)
+            core.apply_controlword(value)
         elif index == 0x6060:
             if value not in (Mode.NO_MODE, Mode.CST):
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
-            self._mode = value
+            core.mode = value
         elif index == 0x6071:
-            self._target = value
+            core.target = value
         elif index == 0x60B2:
-            self._offset = value
+            core.offset = value
         elif index == 0x6072:
-            self._max_torque = value
+            core.max_torque = value
         elif index == 0x1005:
             if value & 0x7FF != L.COB_SYNC or value & 0x40000000:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)  # SYNC consumer on 0x080 only
         elif index == 0x1006:
-            if value != 0 and abs(value - self.sample_time_s * 1e6) > 0.5:
+            cycle_us = core.period_us(value)
+            if cycle_us is None:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)  # the plant's period is fixed
-            self._cycle_us = value if value else int(round(self.sample_time_s * 1e6))
+            self._cycle_us = cycle_us
         elif index == 0x1017:
             self._hb_ms = value
         elif index == 0x2002:
-            self._overload_ms = value
+            core.overload_ms = value
         elif index == 0x2003:
             self._sync_lost_periods = value
         else:

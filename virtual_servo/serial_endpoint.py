@@ -57,7 +57,6 @@ from __future__ import annotations
 import errno
 import fcntl
 import logging
-import math
 import os
 import select
 import signal
@@ -72,7 +71,8 @@ from collections import deque
 from urllib.parse import urlsplit
 
 from drivers import serial_protocol as P
-from drivers.cia402 import Cia402StateMachine, Mode, State, supported_modes_bits
+from drivers.cia402 import Mode, State, supported_modes_bits
+from virtual_servo.drive_core import DriveCoreView, ErrorClass, VirtualDriveCore
 
 log = logging.getLogger("virtual_servo.serial")
 
@@ -86,6 +86,12 @@ ERR_REG_GENERIC = 0x01
 ERR_REG_CURRENT = 0x02
 ERR_REG_COMMUNICATION = 0x10
 ERR_REG_MANUFACTURER = 0x80
+#: error register (0x1001) classes, first match wins (see VirtualDriveCore.error_register)
+ERROR_CLASSES: tuple[ErrorClass, ...] = (
+    (0xF000, (0x2000,), ERR_REG_CURRENT),
+    (0xFF00, (0x8100,), ERR_REG_COMMUNICATION),
+    (0xFF00, (0xFF00,), ERR_REG_MANUFACTURER),
+)
 
 ABORT_READ_ONLY = 0x06010002
 ABORT_NO_OBJECT = 0x06020000
@@ -97,18 +103,8 @@ _S_FB = struct.Struct("<BBHIHbiihHHi")
 _CRC = struct.Struct("<H")
 _T_FB = int(P.MsgType.FEEDBACK)
 _V = P.WIRE_VERSION
-_I16 = (-0x8000, 0x7FFF)
-_I32 = (-0x80000000, 0x7FFFFFFF)
 _LOOPBACK = ("127.0.0.1", "localhost", "::1")
 _WRITE_STALL_S = 0.05
-
-
-def _clamp_int(x: float, lo_hi: tuple[int, int]) -> int:
-    if not math.isfinite(x):
-        return 0
-    v = int(round(x))
-    lo, hi = lo_hi
-    return lo if v < lo else (hi if v > hi else v)
 
 
 class _Abort(Exception):
@@ -275,7 +271,7 @@ def transport_from_spec(spec: str):
 
 
 # -- the servo -------------------------------------------------------------------------------
-class SerialServo:
+class SerialServo(DriveCoreView):
     """A CiA 402 CST drive around a :class:`virtual_servo.Plant`, on a serial transport.
 
     transport: :class:`PtyTransport` or :class:`TcpTransport` (closed by :meth:`close`); plant:
@@ -301,10 +297,16 @@ class SerialServo:
         if not sample_time_s > 0 or not rated_force_N > 0 or not counts_per_m > 0:
             raise ValueError("sample_time_s, rated_force_N and counts_per_m must be > 0")
         self.transport = transport
-        self.plant = plant
-        self.sample_time_s = float(sample_time_s)
-        self.rated_force_N = float(rated_force_N)
-        self.counts_per_m = float(counts_per_m)
+        #: counters: hellos, syncs, steps, commands, feedback, heartbeats, emcy, params, ...
+        self.stats = dict.fromkeys((
+            "hellos", "syncs", "steps", "commands", "feedback", "heartbeats", "emcy", "params",
+            "sync_without_session", "bad_mode", "unexpected_frames", "suppressed_frames"), 0)
+        # drive state (the holding brake holds the plant outside Operation Enabled)
+        self._core = VirtualDriveCore(
+            plant, sample_time_s, rated_force_N, counts_per_m, mode=0,
+            max_torque_pm=int(max_torque_pm), brake_when_disabled=True,
+            error_classes=ERROR_CLASSES, emcy=self._send_emcy, stats=self.stats, log=log,
+            name="serial servo")
         self.sync_lost_periods = int(sync_lost_periods)
         self.sync_lost_min_s = float(sync_lost_min_s)
         self.identity = dict(IDENTITY, **(identity or {}))
@@ -313,25 +315,15 @@ class SerialServo:
         self.silent = False
         self.feedback_muted = False
         self.heartbeat_enabled = True
-        self._period_us = int(round(self.sample_time_s * 1e6))
+        self._period_us = self._core.period_us()
         self._hb_ms = int(round(heartbeat_period_s * 1000.0))
-        self._max_torque = int(max_torque_pm)
-        self._sm = Cia402StateMachine()
-        self._sm.initialised()
-        self._mode = 0
-        self._target = 0
-        self._offset = 0
         self._echo = 0
         self._pending = None
-        self._first = True
         self._session = False
         self._nmt = P.NmtState.BOOT_UP
         self._seq = 0
         self._dec = P.StreamDecoder()
-        now = time.monotonic()
-        self._last_sync = now
-        self._oe_since = now
-        self._next_hb = now
+        self._next_hb = time.monotonic()
         self._garbage: deque = deque()
         self._inbox: deque = deque()
         self._due = 0.0  # next heartbeat / watchdog check (monotonic s)
@@ -342,10 +334,6 @@ class SerialServo:
         self._thread: threading.Thread | None = None
         self._closed = False
         self.exception: BaseException | None = None
-        #: counters: hellos, syncs, steps, commands, feedback, heartbeats, emcy, params, ...
-        self.stats = dict.fromkeys((
-            "hellos", "syncs", "steps", "commands", "feedback", "heartbeats", "emcy", "params",
-            "sync_without_session", "bad_mode", "unexpected_frames", "suppressed_frames"), 0)
         self._od = self._build_od()
         transport.on_connect = self._on_connect
         transport.on_disconnect = self._on_disconnect
@@ -377,25 +365,7 @@ class SerialServo:
     def banner(self) -> str:
         return self.transport.banner
 
-    @property
-    def state(self) -> State:
-        return self._sm.state
-
-    @property
-    def statusword(self) -> int:
-        return self._sm.statusword
-
-    @property
-    def error_code(self) -> int:
-        return self._sm.error_code
-
-    @property
-    def nmt_state(self) -> int:
-        return self._nmt
-
-    @property
-    def mode(self) -> int:
-        return self._mode
+    # state, statusword, error_code, nmt_state, mode: DriveCoreView
 
     def link_stats(self) -> dict:
         out = self._dec.counters()
@@ -405,7 +375,7 @@ class SerialServo:
 
     def inject_fault(self, code: int = EC_FORCED) -> None:
         """Force FAULT with error code ``code`` (EMCY sent), from any thread."""
-        self._call_soon(lambda: self._fault(code))
+        self._call_soon(lambda: self._core.fault(code))
 
     def inject_bytes(self, data: bytes) -> None:
         """Write ``data`` raw into the stream just before the next FEEDBACK, from any thread."""
@@ -502,12 +472,13 @@ class SerialServo:
                 nxt = self._next_hb + hb_s
                 self._next_hb = nxt if nxt > now else now + hb_s
             wait = min(wait, max(self._next_hb - now, 0.0005))
-        if (self._sm.state is State.OPERATION_ENABLED and self._nmt == P.NmtState.OPERATIONAL
+        core = self._core
+        if (core.sm.state is State.OPERATION_ENABLED and self._nmt == P.NmtState.OPERATIONAL
                 and self.sync_lost_periods > 0):
             limit = max(self.sync_lost_periods * self._period_us / 1e6, self.sync_lost_min_s)
-            if now - max(self._last_sync, self._oe_since) > limit:
-                log.warning("serial servo: no SYNC for %.3f s", now - self._last_sync)
-                self._fault(EC_SYNC_LOST)
+            if core.sync_silence_s(now) > limit:
+                log.warning("serial servo: no SYNC for %.3f s", now - core.last_sync)
+                core.fault(EC_SYNC_LOST)
                 self._nmt = P.NmtState.PRE_OPERATIONAL
         return wait
 
@@ -564,9 +535,10 @@ class SerialServo:
         self._session = True
         self._nmt = P.NmtState.PRE_OPERATIONAL
         self._pending = None
-        self._apply_controlword(0x0000)  # the session default: disable voltage
-        self._mode = 0
-        self._target = self._offset = 0
+        core = self._core
+        core.apply_controlword(0x0000)  # the session default: disable voltage
+        core.mode = 0
+        core.target = core.offset = 0
         self._echo = seq
         self._seq = 0
         if self.reset_plant_on_hello:
@@ -584,48 +556,39 @@ class SerialServo:
             self.stats["sync_without_session"] += 1
             return
         self.stats["syncs"] += 1
-        self._last_sync = time.monotonic()
+        core = self._core
+        core.last_sync = time.monotonic()
         if self._nmt != P.NmtState.OPERATIONAL:
             self._nmt = P.NmtState.OPERATIONAL
         cmd = self._pending
         if cmd is not None:
             self._pending = None
             seq, c = cmd
-            self._apply_controlword(c.controlword)
+            core.apply_controlword(c.controlword)
             if c.mode_of_operation in (Mode.NO_MODE, Mode.CST):
-                self._mode = c.mode_of_operation
+                core.mode = c.mode_of_operation
             else:
                 self.stats["bad_mode"] += 1
-            self._target = c.target_force
-            self._offset = c.torque_offset
+            core.target = c.target_force
+            core.offset = c.torque_offset
             self._echo = seq
-        p = self.plant
-        running = self._sm.state is State.OPERATION_ENABLED and self._mode == Mode.CST
-        if running:
-            if self._first:
-                self._first = False
-            else:
-                pm = self._target + self._offset
-                lim = self._max_torque
-                pm = lim if pm > lim else (-lim if pm < -lim else pm)
-                p.step(pm * self.rated_force_N / 1000.0)
-                self.stats["steps"] += 1
+        running = core.cst_enabled
+        core.sync_step(running)
         self._send_feedback(n, running)
 
     def _send_feedback(self, n: int, running: bool) -> None:
         if self.feedback_muted:
             self.stats["suppressed_frames"] += 1
             return
-        p = self.plant
-        cpm = self.counts_per_m
-        sm = self._sm
+        core = self._core
+        sm = core.sm
         seq = self._seq
         self._seq = (seq + 1) & 0xFFFF
         body = _S_FB.pack(
-            _V, _T_FB, seq, n & 0xFFFFFFFF, sm.statusword, self._mode,
-            _clamp_int(p.measured_position() * cpm, _I32), _clamp_int(p.v * cpm, _I32),
-            _clamp_int(p.applied_force * 1000.0 / self.rated_force_N, _I16) if running else 0,
-            sm.error_code, self._echo, _clamp_int(p.contact_force * 1000.0, _I32))
+            _V, _T_FB, seq, n & 0xFFFFFFFF, sm.statusword, core.mode,
+            core.position_counts(), core.velocity_counts(),
+            core.force_actual_pm() if running else 0,
+            sm.error_code, self._echo, core.contact_force_mN())
         frame = P.cobs_encode(body + _CRC.pack(crc_hqx(body, 0xFFFF))) + b"\x00"
         g = self._garbage
         if g:
@@ -633,51 +596,7 @@ class SerialServo:
         self.stats["feedback"] += 1
         self._tx(frame)
 
-    # -- drive -------------------------------------------------------------------------------
-    def _apply_controlword(self, cw: int) -> None:
-        sm = self._sm
-        before = sm.state
-        after = sm.apply_controlword(cw)
-        if after is before:
-            return
-        if after is State.OPERATION_ENABLED:
-            self._first = True
-            self._oe_since = time.monotonic()
-        elif before is State.OPERATION_ENABLED:
-            self._brake()
-        if before is State.FAULT:
-            self._send_emcy(0, 0)
-        log.debug("serial servo: %s -> %s (cw 0x%04X)", before.value, after.value, cw)
-
-    def _brake(self) -> None:
-        """Leaving OPERATION ENABLED: the holding brake stops and holds the motor."""
-        self.plant.v = 0.0
-        self.plant.applied_force = 0.0
-
-    def _fault(self, code: int) -> None:
-        sm = self._sm
-        if sm.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
-            return
-        was_oe = sm.state is State.OPERATION_ENABLED
-        sm.fault(code)
-        if was_oe:
-            self._brake()
-        log.warning("serial servo: fault 0x%04X", code)
-        self._send_emcy(code, self._error_register())
-
-    def _error_register(self) -> int:
-        code = self._sm.error_code
-        if self._sm.state is not State.FAULT or not code:
-            return 0
-        reg = ERR_REG_GENERIC
-        if code & 0xF000 == 0x2000:
-            reg |= ERR_REG_CURRENT
-        elif code & 0xFF00 == 0x8100:
-            reg |= ERR_REG_COMMUNICATION
-        elif code & 0xFF00 == 0xFF00:
-            reg |= ERR_REG_MANUFACTURER
-        return reg
-
+    # -- drive (the logic is VirtualDriveCore's) ----------------------------------------------
     def _send_emcy(self, code: int, register: int) -> None:
         self.stats["emcy"] += 1
         self._send(P.Emcy(code, register))
@@ -685,14 +604,14 @@ class SerialServo:
     # -- object dictionary -------------------------------------------------------------------
     def _build_od(self) -> dict:
         """(index, sub) -> (struct format, getter, setter or None)."""
-        p = self.plant
-        cpm = self.counts_per_m
+        core = self._core
         ident = self.identity
 
         def set_period(v: int) -> None:
-            if v != 0 and abs(v - self.sample_time_s * 1e6) > 0.5:
+            period_us = core.period_us(v)
+            if period_us is None:
                 raise _Abort(ABORT_VALUE_RANGE)  # the plant's period is fixed
-            self._period_us = v if v else int(round(self.sample_time_s * 1e6))
+            self._period_us = period_us
 
         def set_hb(v: int) -> None:
             self._hb_ms = v
@@ -702,18 +621,15 @@ class SerialServo:
         def set_mode(v: int) -> None:
             if v not in (Mode.NO_MODE, Mode.CST):
                 raise _Abort(ABORT_VALUE_RANGE)
-            self._mode = v
+            core.mode = v
 
         def set_max(v: int) -> None:
             if v > 0x7FFF:
                 raise _Abort(ABORT_VALUE_RANGE)
-            self._max_torque = v
-
-        def set_cw(v: int) -> None:
-            self._apply_controlword(v)
+            core.max_torque = v
 
         return {
-            (0x1001, 0): ("<B", self._error_register, None),
+            (0x1001, 0): ("<B", core.error_register, None),
             (0x1006, 0): ("<I", lambda: self._period_us, set_period),
             (0x1017, 0): ("<H", lambda: self._hb_ms, set_hb),
             (0x1018, 0): ("<B", lambda: 4, None),
@@ -721,20 +637,19 @@ class SerialServo:
             (0x1018, 2): ("<I", lambda: ident["product_code"], None),
             (0x1018, 3): ("<I", lambda: ident["revision"], None),
             (0x1018, 4): ("<I", lambda: ident["serial_number"], None),
-            (0x2001, 0): ("<i", lambda: _clamp_int(p.contact_force * 1000.0, _I32), None),
-            (0x603F, 0): ("<H", lambda: self._sm.error_code, None),
-            (0x6040, 0): ("<H", lambda: self._sm.controlword, set_cw),
-            (0x6041, 0): ("<H", lambda: self._sm.statusword, None),
-            (0x6060, 0): ("<b", lambda: self._mode, set_mode),
-            (0x6061, 0): ("<b", lambda: self._mode, None),
-            (0x6064, 0): ("<i", lambda: _clamp_int(p.measured_position() * cpm, _I32), None),
-            (0x606C, 0): ("<i", lambda: _clamp_int(p.v * cpm, _I32), None),
-            (0x6071, 0): ("<h", lambda: self._target, None),
-            (0x6072, 0): ("<H", lambda: self._max_torque, set_max),
-            (0x6076, 0): ("<I", lambda: int(round(self.rated_force_N * 1000.0)), None),
-            (0x6077, 0): ("<h", lambda: _clamp_int(p.applied_force * 1000.0 / self.rated_force_N,
-                                                   _I16), None),
-            (0x60B2, 0): ("<h", lambda: self._offset, None),
+            (0x2001, 0): ("<i", core.contact_force_mN, None),
+            (0x603F, 0): ("<H", lambda: core.sm.error_code, None),
+            (0x6040, 0): ("<H", lambda: core.sm.controlword, core.apply_controlword),
+            (0x6041, 0): ("<H", lambda: core.sm.statusword, None),
+            (0x6060, 0): ("<b", lambda: core.mode, set_mode),
+            (0x6061, 0): ("<b", lambda: core.mode, None),
+            (0x6064, 0): ("<i", core.position_counts, None),
+            (0x606C, 0): ("<i", core.velocity_counts, None),
+            (0x6071, 0): ("<h", lambda: core.target, None),
+            (0x6072, 0): ("<H", lambda: core.max_torque, set_max),
+            (0x6076, 0): ("<I", core.rated_force_mN, None),
+            (0x6077, 0): ("<h", core.force_actual_pm, None),
+            (0x60B2, 0): ("<h", lambda: core.offset, None),
             (0x6502, 0): ("<I", lambda: supported_modes_bits(Mode.CST), None),
         }
 

@@ -554,21 +554,6 @@ def _dec_sync(raw, seq):
     return Sync(_S_SYNC.unpack_from(raw)[3])
 
 
-def _dec_cycle_command(raw, seq):
-    _fixed_len(_S_CYCLE_COMMAND, raw, "CYCLE_COMMAND")
-    return CycleCommand(*_S_CYCLE_COMMAND.unpack_from(raw)[3:])
-
-
-def _dec_feedback(raw, seq):
-    _fixed_len(_S_FEEDBACK, raw, "FEEDBACK")
-    return Feedback(*_S_FEEDBACK.unpack_from(raw)[3:])
-
-
-def _dec_param_read(raw, seq):
-    _fixed_len(_S_PARAM_READ, raw, "PARAM_READ")
-    return ParamRead(*_S_PARAM_READ.unpack_from(raw)[3:])
-
-
 def _dec_param_read_reply(raw, seq):
     n = len(raw) - CRC_LEN
     fixed = _S_PARAM_READ_REPLY.size
@@ -597,33 +582,28 @@ def _dec_param_write(raw, seq):
     return ParamWrite(index, sub, bytes(raw[fixed:n]))
 
 
-def _dec_param_write_reply(raw, seq):
-    _fixed_len(_S_PARAM_WRITE_REPLY, raw, "PARAM_WRITE_REPLY")
-    return ParamWriteReply(*_S_PARAM_WRITE_REPLY.unpack_from(raw)[3:])
-
-
-def _dec_heartbeat(raw, seq):
-    _fixed_len(_S_HEARTBEAT, raw, "HEARTBEAT")
-    return Heartbeat(*_S_HEARTBEAT.unpack_from(raw)[3:])
-
-
-def _dec_emcy(raw, seq):
-    _fixed_len(_S_EMCY, raw, "EMCY")
-    return Emcy(*_S_EMCY.unpack_from(raw)[3:])
+def _fixed_layout(st: struct.Struct, cls, name: str) -> Callable:
+    """Decoder of a fixed-layout message: length check, then the fields after the header."""
+    def dec(raw, seq):
+        _fixed_len(st, raw, name)
+        return cls(*st.unpack_from(raw)[3:])
+    dec.__name__ = f"_dec_{name.lower()}"
+    return dec
 
 
 _DECODERS: Dict[int, Callable] = {
     MsgType.HELLO: _dec_hello,
     MsgType.HELLO_ACK: _dec_hello_ack,
     MsgType.SYNC: _dec_sync,
-    MsgType.CYCLE_COMMAND: _dec_cycle_command,
-    MsgType.FEEDBACK: _dec_feedback,
-    MsgType.PARAM_READ: _dec_param_read,
+    MsgType.CYCLE_COMMAND: _fixed_layout(_S_CYCLE_COMMAND, CycleCommand, "CYCLE_COMMAND"),
+    MsgType.FEEDBACK: _fixed_layout(_S_FEEDBACK, Feedback, "FEEDBACK"),
+    MsgType.PARAM_READ: _fixed_layout(_S_PARAM_READ, ParamRead, "PARAM_READ"),
     MsgType.PARAM_READ_REPLY: _dec_param_read_reply,
     MsgType.PARAM_WRITE: _dec_param_write,
-    MsgType.PARAM_WRITE_REPLY: _dec_param_write_reply,
-    MsgType.HEARTBEAT: _dec_heartbeat,
-    MsgType.EMCY: _dec_emcy,
+    MsgType.PARAM_WRITE_REPLY: _fixed_layout(_S_PARAM_WRITE_REPLY, ParamWriteReply,
+                                             "PARAM_WRITE_REPLY"),
+    MsgType.HEARTBEAT: _fixed_layout(_S_HEARTBEAT, Heartbeat, "HEARTBEAT"),
+    MsgType.EMCY: _fixed_layout(_S_EMCY, Emcy, "EMCY"),
 }
 # Plain-int keys so the lookup does not go through IntEnum hashing.
 _DECODERS = {int(k): v for k, v in _DECODERS.items()}

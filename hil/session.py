@@ -102,7 +102,8 @@ class Session:
 
     def __init__(self, cfg: RunConfig, *, out_dir: str | Path | None = None,
                  drive: Drive | None = None, progress: bool = False, status: bool = False,
-                 handle_signals: bool = False, drive_kwargs: dict | None = None) -> None:
+                 handle_signals: bool = False, drive_kwargs: dict | None = None,
+                 clock=None) -> None:
         self.cfg = cfg
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.drive = drive if drive is not None else drivers.open_drive(cfg, **(drive_kwargs or {}))
@@ -110,6 +111,8 @@ class Session:
         self.status = status
         self.handle_signals = handle_signals
         self._signal: int | None = None
+        #: a clock to use instead of the configured one (tests: scripted missed cycles)
+        self.clock = clock
         self._build()
 
     # -- configure ---------------------------------------------------------------------
@@ -180,6 +183,9 @@ class Session:
         realtime = cfg.clock == "realtime"
         clock = RealtimeClock(ts, cfg.realtime.spin_margin_s, capacity=n) if realtime \
             else LockstepClock(ts)
+        if self.clock is not None:
+            clock = self.clock
+        timed = realtime or self.clock is not None
         rt_warnings: list[str] = []
         flush_every = max(1, min(rec.shape[0] // 2, int(cfg.recording.flush_interval_s / ts)))
         outcome, stop_reason = "completed", ""
@@ -213,7 +219,7 @@ class Session:
             sample, command, cycle = drive.sample, drive.command, core.cycle
             lateness = 0.0
             while core.k < n:
-                if realtime:
+                if timed:
                     missed = clock.wait()
                     if missed:
                         core.skip(missed)

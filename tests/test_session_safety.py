@@ -139,3 +139,42 @@ def test_sigkill_leaves_a_readable_recording_with_bounded_loss(tmp_path):
     assert t[-1] > ran_s - 1.0
     r = subprocess.run([HIL, "plot", str(out)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "truncated" in r.stdout
+
+
+class ScriptedStallClock:
+    """Lockstep, but every ``every`` cycles the loop 'stalls' for ``gap`` cycles (as the VM
+    here does for 100+ ms): wait() reports them as missed, like the real-time clock."""
+
+    def __init__(self, every, gap):
+        self.every, self.gap, self.k, self.missed_cycles = every, gap, 0, 0
+        self.last_lateness_s = 0.0
+
+    def start(self):
+        pass
+
+    def wait(self):
+        self.k += 1
+        if self.k % self.every == 0:
+            self.missed_cycles += self.gap
+            return self.gap
+        return 0
+
+
+@pytest.mark.parametrize("scenario,overrides", [
+    ("thesis2-smith-right-delay", []),
+    ("thesis6-self-correcting-constant", []),
+    ("thesis7-self-correcting-sine", ["controller.delay_source=fused"]),
+])
+def test_missed_cycles_are_a_gap_the_loop_survives(scenario, overrides):
+    """150 ms stalls every 3 s: the drive keeps its force over the gap (the plant advances),
+    the observers span it, the estimator holds. Known limit: with the correlation estimate
+    alone under a sine delay, the hold (window + max lag after each stall) lets the delay
+    drift 50 ms away and the loop can go unstable; the echo (fused) measures it through."""
+    cfg = cfg_of(scenario, "duration_s=12", *overrides)
+    clock = ScriptedStallClock(3000, 150)
+    res = Session(cfg, clock=clock).run()
+    assert res.outcome == "completed", res.stop_reason
+    assert res.summary["timing"]["missed_cycles"] == 3 * 150
+    rows = res.columns["x"]
+    assert np.isnan(rows).sum() == 3 * 150  # the gaps are rows with t only
+    assert res.summary["metrics"]["tracking_rms_m"] < 5e-3  # 2.4 mm without stalls

@@ -25,6 +25,7 @@ cdef class MasterSide:
     cdef public double x_pred, v_pred, d_cdob, u_f, y_f
     cdef public double dither_std, dither, hp_a, hpu, hpy, hp_u_prev, hp_y_prev, u_fe, y_fe
     cdef unsigned long long rng
+    cdef public double drift_a, dv_est
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil
     cdef double step(self, double x_fb, double v_fb, double x_ref, double v_ref,
                      double delay_s) noexcept nogil

@@ -127,7 +127,8 @@ cdef class MasterSide:
     def __init__(self, int kind, double ts, double mass_kg, double kp, double kv,
                  double cdob_cutoff_rad_s, double history_s, double velocity_cutoff_rad_s=1000.0,
                  bint match_velocity_filter=True, double dither_N=0.0,
-                 double prewhiten_rad_s=0.0, unsigned long long seed=0):
+                 double prewhiten_rad_s=0.0, unsigned long long seed=0,
+                 double drift_cutoff_rad_s=0.0):
         if kind not in (0, 1, 2, 3):
             raise ValueError(f"kind must be 0..3, got {kind}")
         self.kind = kind
@@ -141,6 +142,7 @@ cdef class MasterSide:
         self.ac = lpf_coefficient(cdob_cutoff_rad_s, ts)
         self.av = lpf_coefficient(velocity_cutoff_rad_s, ts)
         self.dither_std = dither_N
+        self.drift_a = lpf_coefficient(drift_cutoff_rad_s, ts) if drift_cutoff_rad_s > 0 else 0.0
         self.hp_a = 1.0 / (1.0 + prewhiten_rad_s * ts) if prewhiten_rad_s > 0.0 else 1.0
         self.rng = seed * <uint64_t>0x2545F4914F6CDD1D + <uint64_t>0x9E37
         self.hist_len = <Py_ssize_t>(history_s / ts) + 2
@@ -172,6 +174,7 @@ cdef class MasterSide:
         self.dither = 0.0
         self.hpu = self.hpy = self.hp_u_prev = self.hp_y_prev = 0.0
         self.u_fe = self.y_fe = 0.0
+        self.dv_est = 0.0
 
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil:
         """Model position (or velocity) ``delay_samples`` samples ago, interpolated."""
@@ -198,7 +201,7 @@ cdef class MasterSide:
     cdef double step(self, double x_fb, double v_fb, double x_ref, double v_ref,
                      double delay_s) noexcept nogil:
         cdef double ts = self.ts, c = self.mn * self.gc, up = self.u_prev, d, um_in
-        cdef double dsamp
+        cdef double dsamp, vm_past
         # Nominal model 1/(Mn s^2), exact under a zero-order hold of u_{k-1}.
         self.x_m += self.v_m * ts + 0.5 * up / self.mn * ts * ts
         self.v_m += up / self.mn * ts
@@ -239,8 +242,16 @@ cdef class MasterSide:
         # Prediction.
         if self.kind == 1 or self.kind == 3:
             dsamp = delay_s / ts
+            vm_past = self.history_at(dsamp, True)
             self.x_pred = x_fb + self.x_m - self.history_at(dsamp, False)
-            self.v_pred = v_fb + self.v_m - self.history_at(dsamp, True)
+            self.v_pred = v_fb + self.v_m - vm_past
+            if self.drift_a > 0.0:
+                # A velocity offset between plant and model (an impulse the model never saw,
+                # e.g. a command held over missed cycles) is not corrected by a Smith predictor
+                # on an integrating plant: it leaves a position error of offset x delay. The
+                # slow estimate of the offset, times the delay, closes that.
+                self.dv_est += self.drift_a * ((v_fb - vm_past) - self.dv_est)
+                self.x_pred += self.dv_est * delay_s
         elif self.kind == 2:
             self.x_pred = x_fb + self.x_d
             self.v_pred = v_fb + self.v_d

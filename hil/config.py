@@ -139,6 +139,8 @@ class ControllerConfig:
     cdob_cutoff_rad_s: float = num(100.0, 0.0, lo_open=True, unit="rad/s", doc="gc")
     history_s: float = num(1.0, 0.0, lo_open=True, unit="s", doc="Smith model history length")
     delay_source: Literal["correlation", "echo", "fused"] = "correlation"
+    drift_cutoff_rad_s: float = num(0.0, 0.0, unit="rad/s",
+                                    doc="Smith: correct a plant/model velocity offset, 0 = off")
 
 
 @dataclass(frozen=True)

@@ -132,7 +132,8 @@ class Session:
                                  c.history_s, r.velocity_cutoff_rad_s,
                                  cfg.estimator.match_velocity_filter,
                                  cfg.estimator.excitation_N if needs_estimator(cfg) else 0.0,
-                                 cfg.estimator.prewhiten_rad_s, cfg.seed)
+                                 cfg.estimator.prewhiten_rad_s, cfg.seed,
+                                 c.drift_cutoff_rad_s)
         e = cfg.estimator
         lead = e.window_s / 2.0 if e.lead_s < 0 else e.lead_s
         self.shaper = DelayShaper(c.smith_delay_s, e.max_rate_s_per_s, ts, e.min_lag_s,

@@ -210,7 +210,6 @@ class Session:
 
                 rt_warnings = apply_realtime_settings(cfg.realtime.priority, cfg.realtime.cpu,
                                                       cfg.realtime.lock_memory)
-            if realtime:
                 # a collection in the middle of the loop costs milliseconds: collect now, then
                 # keep the collector off until the run ends
                 gc.collect()
@@ -247,7 +246,7 @@ class Session:
                         stop_reason += f": x = {fb.position_m:.4g} m outside [" \
                                        f"{cfg.safety.min_position_m}, {cfg.safety.max_position_m}] m"
                     break
-                if k - flushed >= flush_every or (k & 255 == 0 and (
+                if k - flushed >= flush_every or ((k & 255) == 0 and (
                         time.monotonic() - recorder.last_flush_wall) > cfg.recording.flush_interval_s):
                     recorder.append(rec, flushed, k)
                     flushed = k
@@ -266,7 +265,7 @@ class Session:
             outcome = "safety_stop" if phase == "cycle" else "error"
             stop_reason = f"{exc.reason}: {exc}" if phase == "cycle" else (
                 f"{exc.reason} during {phase}: {exc}")
-        except Exception as exc:  # noqa: BLE001 - recorded, drive disabled, then re-raised by CLI
+        except Exception as exc:  # noqa: BLE001 - recorded in run.json, drive disabled
             log.exception("session error")
             outcome, stop_reason = "error", f"{type(exc).__name__}: {exc}"
         finally:
@@ -276,7 +275,7 @@ class Session:
                 from hil.rtsched import restore
 
                 restore()
-            self._shutdown(last_f, outcome)
+            self._shutdown(last_f, outcome, clock if timed else None)
             if old_handlers:
                 for s, h in old_handlers.items():
                     signal.signal(s, h)
@@ -288,12 +287,15 @@ class Session:
         recorder.close(summary)
         return RunResult(outcome, stop_reason, summary, self.out_dir, recorder.columns())
 
-    def _shutdown(self, last_f: float, outcome: str) -> None:
-        """Ramp the force to zero (when the drive still answers), then disable and close."""
+    def _shutdown(self, last_f: float, outcome: str, clock=None) -> None:
+        """Ramp the force to zero over RAMP_CYCLES cycles (on the clock, when interrupted and
+        the drive still answers), then disable and close."""
         drive = self.drive
         try:
-            if drive.enabled and outcome in ("interrupted",) and last_f != 0.0:
+            if drive.enabled and outcome == "interrupted" and last_f != 0.0:
                 for i in range(RAMP_CYCLES, 0, -1):
+                    if clock is not None:
+                        clock.wait()
                     drive.sample()
                     drive.command(last_f * (i - 1) / RAMP_CYCLES)
         except Exception as exc:  # noqa: BLE001

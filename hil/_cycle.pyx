@@ -199,8 +199,8 @@ cdef class LoopCore:
                  double min_pos, double max_pos, double following_limit=0.0,
                  int force_limit_cycles=0, int delay_source=0, bint adaptive=False,
                  double fixed_delay=0.0, double contact_threshold=1e300,
-                 Py_ssize_t contact_hold=0, int low_conf_policy=0, Py_ssize_t low_conf_cycles=0, double x_init=0.0,
-                 Py_ssize_t accept_delay=0, double contact_filter_rad_s=50.0,
+                 Py_ssize_t contact_hold=0, int low_conf_policy=0, Py_ssize_t low_conf_cycles=0,
+                 double x_init=0.0, Py_ssize_t accept_delay=0, double contact_filter_rad_s=50.0,
                  double max_jump_s=1e300):
         if rec.shape[1] != NCOL:
             raise ValueError(f"record buffer needs {NCOL} columns")

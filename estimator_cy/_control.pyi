@@ -1,0 +1,73 @@
+"""Type stub for the compiled controller kernels (SI units: m, s, N, kg, rad/s)."""
+
+KIND_NONE: int
+KIND_SMITH: int
+KIND_CDOB: int
+KIND_SMITH_ADAPTIVE: int
+KINDS: dict[str, int]
+
+def lpf_coefficient(cutoff_rad_s: float, ts: float) -> float:
+    """a = g Ts / (1 + g Ts) of the first-order low-pass y_k = y_{k-1} + a (x_k - y_{k-1})."""
+
+class LowPass:
+    a: float
+    y: float
+    def __init__(self, cutoff_rad_s: float, ts: float, y0: float = ...) -> None: ...
+    def step(self, x: float) -> float: ...
+
+class RobotSide:
+    """Pseudo-derivative velocity v [m/s], DOB output f_dis [N], RFOB estimate f_ext_est [N]."""
+    ts: float
+    mn: float
+    gv: float
+    gd: float
+    dob_enabled: bool
+    v: float
+    z: float
+    f_prev: float
+    f_dis: float
+    f_ext_est: float
+    gap: int  # missed cycles before the next measurement
+    def __init__(self, ts: float, mass_kg: float, velocity_cutoff_rad_s: float,
+                 dob_cutoff_rad_s: float, dob_enabled: bool = ..., rfob_bias_N: float = ...,
+                 rfob_ripple_N: float = ..., rfob_ripple_period_m: float = ...,
+                 rfob_viscous_Ns_per_m: float = ...) -> None: ...
+    def reset(self) -> None: ...
+    def py_step(self, x: float, u_d: float, force_limit: float = ...) -> float:
+        """measure(x [m]) then actuate(u_d [N]); returns the applied force [N]."""
+
+class MasterSide:
+    """PD on a delay-compensated prediction; kind 0 none, 1 smith, 2 cdob, 3 smith_adaptive."""
+    kind: int
+    x_pred: float
+    v_pred: float
+    d_cdob: float
+    u: float
+    u_f: float
+    y_f: float
+    u_fe: float
+    y_fe: float
+    dither: float
+    dv_est: float
+    def __init__(self, kind: int, ts: float, mass_kg: float, kp: float, kv: float,
+                 cdob_cutoff_rad_s: float, history_s: float, velocity_cutoff_rad_s: float = ...,
+                 match_velocity_filter: bool = ..., dither_N: float = ...,
+                 prewhiten_rad_s: float = ..., seed: int = ...,
+                 drift_cutoff_rad_s: float = ...) -> None: ...
+    def reset(self) -> None: ...
+    def model_history(self, delay_s: float) -> tuple[float, float]:
+        """(x_m [m], v_m [m/s]) of the Smith model ``delay_s`` ago, interpolated."""
+    def py_step(self, x_fb: float, v_fb: float, x_ref: float, v_ref: float,
+                delay_s: float) -> float:
+        """One step; returns u [N]."""
+    def py_hold(self, cycles: int) -> None:
+        """Advance the models over missed cycles with u held."""
+
+class DelayShaper:
+    """Hold, (optionally) extrapolate and rate-limit a raw delay estimate [s]."""
+    value: float
+    target: float
+    slope: float
+    def __init__(self, initial_s: float, max_rate_s_per_s: float, ts: float, lo: float = ...,
+                 hi: float = ..., trend_tau_s: float = ..., lead_s: float = ...) -> None: ...
+    def py_update(self, raw: float, accept: bool = ...) -> float: ...

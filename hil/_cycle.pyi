@@ -1,0 +1,53 @@
+"""Type stub for the compiled cycle: delay lines and the loop core (SI units)."""
+import numpy as np
+
+COLUMNS: tuple[str, ...]  # the samples.csv header
+EXTRA_COLUMNS: tuple[str, ...]  # diagnostics.csv columns
+ALL_COLUMNS: tuple[str, ...]
+REASONS: tuple[str, ...]  # estimator gate reasons, by code
+STOP_REASONS: dict[int, str]
+
+class DelayLine:
+    """One direction of the emulated network; delivery never reorders."""
+    width: int
+    jitter: float  # [s]
+    loss: float
+    out: np.ndarray  # last delivered payload
+    out_seq: int
+    sent: int
+    lost: int
+    dropped: int
+    delivered: int
+    overflow: int
+    def __init__(self, capacity: int, width: int, jitter_s: float = ...,
+                 loss_probability: float = ..., seed: int = ...) -> None: ...
+    def py_push(self, seq: int, t: float, delay: float, values) -> None:
+        """Send a packet at t [s] that arrives at t + delay [s] (+ jitter)."""
+    def py_receive(self, t: float) -> bool:
+        """True when a new packet was delivered by t [s]."""
+    @property
+    def in_flight(self) -> int: ...
+
+class LoopCore:
+    """Robot side + network + master; ``cycle`` is the one definition of a cycle's order."""
+    k: int
+    n: int
+    stopped: bool
+    stop_code: int
+    fallback_active: bool
+    rec: np.ndarray
+    def __init__(self, robot, master, shaper, forward: DelayLine, backward: DelayLine,
+                 estimator, ts: float, x_ref: np.ndarray, v_ref: np.ndarray,
+                 fwd_delay: np.ndarray, bwd_delay: np.ndarray, rec: np.ndarray, *,
+                 force_limit: float, min_pos: float, max_pos: float,
+                 following_limit: float = ..., force_limit_cycles: int = ...,
+                 delay_source: int = ..., adaptive: bool = ..., fixed_delay: float = ...,
+                 contact_threshold: float = ..., contact_hold: int = ...,
+                 low_conf_policy: int = ..., low_conf_cycles: int = ..., x_init: float = ...,
+                 accept_delay: int = ..., contact_filter_rad_s: float = ...,
+                 max_jump_s: float = ...) -> None: ...
+    def cycle(self, x: float, f_ext_true: float, fresh: bool, lateness_s: float) -> float:
+        """One cycle for sampled position x [m]; returns the force [N] for the next period."""
+    def skip(self, cycles: int) -> None:
+        """Missed real-time cycles: a gap the observers and models span."""
+    def ncols(self) -> int: ...

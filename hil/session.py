@@ -25,7 +25,7 @@ import drivers
 from drivers.base import Drive, DriveError
 from estimator_cy._control import KINDS, DelayShaper, MasterSide, RobotSide
 from hil import metrics
-from hil._cycle import ALL_COLUMNS, STOP_REASONS, LoopCore
+from hil._cycle import ALL_COLUMNS, REASONS, STOP_REASONS, LoopCore
 from hil.clock import LockstepClock, RealtimeClock
 from hil.config import RunConfig
 from hil.link import build_link
@@ -160,7 +160,9 @@ class Session:
 
     def _header(self) -> dict:
         return {"name": self.cfg.name, "config": self.cfg.to_dict(), "versions": package_versions(),
-                "columns": list(ALL_COLUMNS), "started_unix": time.time(),
+                "columns": list(ALL_COLUMNS),
+                "est_reason_codes": {i: r for i, r in enumerate(REASONS)},
+                "started_unix": time.time(),
                 "sample_time_s": self.cfg.sample_time_s, "drive": self.drive.kind}
 
     # -- signals -----------------------------------------------------------------------

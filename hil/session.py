@@ -212,6 +212,13 @@ class Session:
 
                 rt_warnings = apply_realtime_settings(cfg.realtime.priority, cfg.realtime.cpu,
                                                       cfg.realtime.lock_memory)
+                limit = 0.8 * ts
+                if getattr(drive, "feedback_timeout_s", 0.0) > limit:
+                    # a lockstep-sized wait would stretch a cycle with a lost frame
+                    rt_warnings.append(f"drive.feedback_timeout_s {drive.feedback_timeout_s:g} s "
+                                       f"capped at {limit:g} s (80 % of the cycle) in real time")
+                    log.warning(rt_warnings[-1])
+                    drive.feedback_timeout_s = limit
                 # a collection in the middle of the loop costs milliseconds: collect now, then
                 # keep the collector off until the run ends
                 gc.collect()

@@ -179,7 +179,7 @@ cdef class LoopCore:
     cdef public bint adaptive, estimate, stopped
     cdef public int stop_code
     cdef public double contact_threshold
-    cdef public Py_ssize_t contact_hold, contact_left
+    cdef public Py_ssize_t contact_hold, contact_left, window
     cdef public double u_d, fixed_delay, last_echo_rtt
     cdef public int64_t applied_seq, echo_seq
     cdef public Py_ssize_t echo_age
@@ -201,7 +201,7 @@ cdef class LoopCore:
                  double fixed_delay=0.0, double contact_threshold=1e300,
                  Py_ssize_t contact_hold=0, int low_conf_policy=0, Py_ssize_t low_conf_cycles=0,
                  double x_init=0.0, Py_ssize_t accept_delay=0, double contact_filter_rad_s=50.0,
-                 double max_jump_s=1e300):
+                 double max_jump_s=1e300, Py_ssize_t window=0):
         if rec.shape[1] != NCOL:
             raise ValueError(f"record buffer needs {NCOL} columns")
         self.robot = robot
@@ -230,6 +230,7 @@ cdef class LoopCore:
         self.fixed_delay = fixed_delay
         self.contact_threshold = contact_threshold
         self.contact_hold = contact_hold
+        self.window = window
         self.contact_left = 0
         self.low_conf_policy = low_conf_policy
         self.low_conf_cycles = low_conf_cycles
@@ -432,8 +433,12 @@ cdef class LoopCore:
         self.robot.gap += m
         self.master.hold(m)
         # the windows now span the gap: no estimate until they have refilled
-        if self.contact_left < self.contact_hold:
-            self.contact_left = self.contact_hold
+        # (the y-window must refill, and the u-window at the lag in use: window + that lag)
+        hold = self.window + <Py_ssize_t>(self.shaper.value / self.ts) + self.pend_len + 20
+        if hold > self.contact_hold + m:
+            hold = self.contact_hold + m
+        if self.contact_left < hold:
+            self.contact_left = hold
         if self.estimate:
             for i in range(m):
                 self.estimator.update(self.master.u_fe, self.master.y_fe)

@@ -150,12 +150,14 @@ class Session:
             following_limit=s.following_error_m, force_limit_cycles=s.force_limit_cycles,
             delay_source=SOURCES[c.delay_source], adaptive=adaptive,
             fixed_delay=c.smith_delay_s, contact_threshold=e.contact_threshold_N,
-            contact_hold=int(round((e.window_s + e.max_lag_s) / ts)),
+            # contact corrupts y_f only: once the y-window has refilled the estimate is clean
+            contact_hold=int(round(e.window_s / ts)) + 20,
             low_conf_policy=LOW_CONFIDENCE[s.low_confidence],
             low_conf_cycles=int(round(s.low_confidence_after_s / ts)) if adaptive else 0,
             x_init=cfg.plant.initial_position_m,
             accept_delay=int(round(e.accept_delay_s / ts)),
-            contact_filter_rad_s=e.contact_filter_rad_s, max_jump_s=e.max_jump_s)
+            contact_filter_rad_s=e.contact_filter_rad_s, max_jump_s=e.max_jump_s,
+            window=int(round(e.window_s / ts)))
         self.recorder = Recorder(self.out_dir)
 
     def _header(self) -> dict:

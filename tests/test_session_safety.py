@@ -163,13 +163,14 @@ class ScriptedStallClock:
 @pytest.mark.parametrize("scenario,overrides", [
     ("thesis2-smith-right-delay", []),
     ("thesis6-self-correcting-constant", []),
+    ("thesis7-self-correcting-sine", []),
     ("thesis7-self-correcting-sine", ["controller.delay_source=fused"]),
 ])
 def test_missed_cycles_are_a_gap_the_loop_survives(scenario, overrides):
     """150 ms stalls every 3 s: the drive keeps its force over the gap (the plant advances),
-    the observers span it, the estimator holds. Known limit: with the correlation estimate
-    alone under a sine delay, the hold (window + max lag after each stall) lets the delay
-    drift 50 ms away and the loop can go unstable; the echo (fused) measures it through."""
+    the observers span it, the estimator holds until its windows have refilled at the lag in
+    use (window + current delay), so under the sine delay it resumes before the delay has
+    drifted far; the echo (fused) measures through the stall."""
     cfg = cfg_of(scenario, "duration_s=12", *overrides)
     clock = ScriptedStallClock(3000, 150)
     res = Session(cfg, clock=clock).run()

@@ -63,6 +63,10 @@ _SDO_ABORT_TEXT = {
 }
 
 
+#: manufacturer object of the virtual servo: the counter of the SYNC a TPDO was sampled at
+SYNC_ECHO = (0x2004, 0)
+
+
 def open_bus(bus_cfg) -> can.BusABC:
     """A python-can bus for a :class:`hil.config.BusConfig` (``options`` passed as keywords,
     e.g. ``host``/``port`` for the socketcand interface)."""
@@ -161,8 +165,8 @@ class CanopenDrive(Drive):
         self._dead = False
         self.identity: dict[str, int] = {}
         #: counters of the cyclic path
-        self.stats = dict.fromkeys(("cycles", "missed", "late_tpdo", "heartbeats", "emcy",
-                                    "other_frames"), 0)
+        self.stats = dict.fromkeys(("cycles", "missed", "late_tpdo", "backlog", "mismatched",
+                                    "heartbeats", "emcy", "other_frames"), 0)
         self._reset_cyclic_state()
 
     @classmethod
@@ -434,8 +438,12 @@ class CanopenDrive(Drive):
         decoders = self._decoders
         raw = self._raw
         # frames that came between cycles: heartbeat/EMCY count, TPDOs are late
+        late_before = self.stats["late_tpdo"]
         while (msg := bus.recv(0.0)) is not None:
             self._other_frame(msg, late=True)
+        # TPDOs carry no SYNC counter: with a backlog of late ones, the next set may belong to
+        # an older SYNC too, so this cycle's values are not trusted as a fresh measurement
+        backlog = self.stats["late_tpdo"] != late_before
         if self.sync_counter:
             self._sync_count = self._sync_count % 240 + 1
             self._send(L.COB_SYNC, bytes((self._sync_count,)))
@@ -463,7 +471,14 @@ class CanopenDrive(Drive):
             got |= dec.bit
         self.stats["cycles"] += 1
         self._check_heartbeat()
-        fresh = got == self._all_bits
+        fresh = got == self._all_bits and not backlog
+        if backlog:
+            self.stats["backlog"] += 1
+        echo = raw.get(SYNC_ECHO) if self.sync_counter else None
+        if fresh and echo and echo != self._sync_count:
+            # the drive echoes the SYNC counter (0x2004): these values belong to another SYNC
+            fresh = False
+            self.stats["mismatched"] += 1
         if not fresh:
             self.stats["missed"] += 1
         fb = self._decode(fresh)

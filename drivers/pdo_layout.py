@@ -12,7 +12,8 @@ The default layout (what ``virtual_servo.eds`` ships; transmission type 1 = ever
     TPDO1 0x180+id  statusword 0x6041 u16 | position actual 0x6064 i32 [counts]
                     | torque actual 0x6077 i16 [per mille]                              8 bytes
     TPDO2 0x280+id  velocity actual 0x606C i32 [counts/s] | error code 0x603F u16
-                    | modes of operation display 0x6061 i8                              7 bytes
+                    | modes of operation display 0x6061 i8
+                    | SYNC counter echo 0x2004 u8 (matches TPDOs to their SYNC)         8 bytes
     TPDO3 0x380+id  contact force 0x2001 i32 [mN] (emulator ground truth)               4 bytes
 """
 from __future__ import annotations
@@ -69,6 +70,7 @@ OBJECTS: dict[tuple[int, int], tuple[str, int, str]] = {
     (0x603F, 0): ("H", 16, "error code"),
     (0x60B2, 0): ("h", 16, "torque offset [per mille of rated]"),
     (0x2001, 0): ("i", 32, "contact force [mN]"),
+    (0x2004, 0): ("B", 8, "SYNC counter echo"),
 }
 
 #: CiA 301 dummy objects (index -> bits) usable as padding in a mapping
@@ -147,7 +149,7 @@ DEFAULT_RPDO: dict[int, tuple[int, ...]] = {
 }
 DEFAULT_TPDO: dict[int, tuple[int, ...]] = {
     1: (entry_for(0x6041), entry_for(0x6064), entry_for(0x6077)),
-    2: (entry_for(0x606C), entry_for(0x603F), entry_for(0x6061)),
+    2: (entry_for(0x606C), entry_for(0x603F), entry_for(0x6061), entry_for(0x2004)),
     3: (entry_for(0x2001),),
 }
 

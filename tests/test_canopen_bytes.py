@@ -204,7 +204,7 @@ ENABLE_TRACE = """
 #: error, mode 10; contact 1500 mN
 TPDOS = frames("""
 181 37 02 40 E2 01 00 7B 00
-281 18 FC FF FF 00 00 0A
+281 18 FC FF FF 00 00 0A 00
 381 DC 05 00 00
 701 05
 """)
@@ -324,8 +324,12 @@ def test_missing_and_late_tpdo(scripted):
     for c, d in TPDOS:  # arrive after the cycle: dropped as late at the next sample
         bus.put(c, d)
     bus.on_sync = lambda: TPDOS
+    # TPDOs carry no SYNC counter here: after a backlog of late ones, the next set could be
+    # late too, so that cycle is not trusted as fresh; the one after is
+    assert not drv.sample().fresh
+    assert drv.stats["late_tpdo"] == 3 and drv.stats["backlog"] == 1
     assert drv.sample().fresh
-    assert drv.stats["late_tpdo"] == 3 and drv.stats["missed"] == 2
+    assert drv.stats["missed"] == 3
 
 
 def test_emcy_pack_unpack():
@@ -358,7 +362,7 @@ def test_fault_statusword_raises_drive_fault(scripted):
     drv.sample()
     fault = frames("""
     181 08 02 40 E2 01 00 00 00
-    281 00 00 00 00 10 23 0A
+    281 00 00 00 00 10 23 0A 00
     381 00 00 00 00
     """)
     bus.on_sync = lambda: fault
@@ -468,13 +472,13 @@ def test_node_cycle_bytes(node_peer):
     peer.send("080")  # first SYNC in Operation Enabled: sample only
     peer.expect("""
     181 37 02 D2 04 00 00 00 00
-    281 00 00 00 00 00 00 0A
+    281 00 00 00 00 00 00 0A 00
     381 00 00 00 00
     """)
     peer.send("201 0F 00 E8 03 00 00\n080")  # 1000 per mille = 100 N for one period
     ref.step(100.0)
     tpdo1 = struct.pack("<Hih", 0x0237, round(ref.measured_position() * 1e6), 1000)
-    tpdo2 = struct.pack("<ihb", round(ref.v * 1e6), 0, 10)
+    tpdo2 = struct.pack("<ihbB", round(ref.v * 1e6), 0, 10, 0)  # SYNC without counter: echo 0
     peer.expect(f"181 {tpdo1.hex(' ')}\n281 {tpdo2.hex(' ')}\n381 00 00 00 00")
     assert node.plant.x == ref.x
     peer.send("201 0F 00 C4 FF 06 00\n080")  # -60 + 6 per mille offset = -5.4 N
@@ -491,7 +495,7 @@ def test_node_emcy_bytes(node_peer):
     node.inject_fault(L.EC_OVERLOAD)
     peer.expect("081 10 23 03 00 00 00 00 00")  # 0x2310, register: generic + current
     peer.send("080")
-    peer.expect("181 08 02 D2 04 00 00 00 00\n281 00 00 00 00 10 23 00\n381 00 00 00 00")
+    peer.expect("181 08 02 D2 04 00 00 00 00\n281 00 00 00 00 10 23 00 00\n381 00 00 00 00")
     peer.send("201 80 00 00 00 00 00")  # fault reset
     peer.expect("081 00 00 00 00 00 00 00 00")  # EMCY error reset
     assert node.state is State.SWITCH_ON_DISABLED
@@ -528,7 +532,7 @@ def test_node_remap_tpdo(node_peer):
     581 80 02 1A 03 22 00 00 08
     """)
     peer.send("000 01 01\n080")
-    peer.expect("181 40 02 D2 04 00 00 00 00\n281 00 00 00 00 00 00 00\n381 00 00 00 00 40 02")
+    peer.expect("181 40 02 D2 04 00 00 00 00\n281 00 00 00 00 00 00 00 00\n381 00 00 00 00 40 02")
 
 
 def test_eds_matches_the_shared_layout():
@@ -549,7 +553,7 @@ def test_eds_matches_the_shared_layout():
         assert tuple(mp[i].default for i in range(1, mp[0].default + 1)) == entries
         assert all(od[i].pdo_mappable for i, _ in L.compile_map(entries)[1])
     assert od[0x1803][1].default & L.COB_ID_INVALID
-    assert [L.compile_map(e)[0].size for e in L.DEFAULT_TPDO.values()] == [8, 7, 4]
+    assert [L.compile_map(e)[0].size for e in L.DEFAULT_TPDO.values()] == [8, 8, 4]
     assert L.compile_map(L.DEFAULT_RPDO[1])[0].size == 6
     with pytest.raises(ValueError, match="cannot be mapped"):
         L.compile_map([0x60FF0020])

@@ -277,6 +277,7 @@ class VirtualServoNode(DriveCoreView):
                 periods = (counter - last) % 240 or 240
             self._sync_counter = counter
         core = self._core
+        core.sync_counter = counter
         core.last_sync = time.monotonic()
         self.stats["syncs"] += 1
         core.sync_step(core.cst_enabled and self._nmt == L.HB_OPERATIONAL, periods)

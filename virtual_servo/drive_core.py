@@ -87,6 +87,7 @@ class VirtualDriveCore:
         self.max_torque = max_torque_pm
         self.overload_ms = overload_ms
         self.first = True
+        self.sync_counter = 0  # counter byte of the last SYNC (0: SYNC without counter)
         self.sat_time = 0.0  # time the motor force has been at its limit [s]
         now = time.monotonic()
         self.last_sync = now
@@ -258,6 +259,7 @@ class VirtualDriveCore:
             (0x603F, 0): sm.error_code,
             (0x6061, 0): self.mode,
             (0x2001, 0): self.contact_force_mN(),
+            (0x2004, 0): self.sync_counter,
             (0x6040, 0): sm.controlword,
             (0x6060, 0): self.mode,
             (0x6071, 0): self.target,

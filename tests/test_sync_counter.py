@@ -1,0 +1,44 @@
+"""SYNC counter (CiA 301) and its echo in TPDO2 (0x2004): TPDOs matched to their SYNC."""
+from drivers import open_drive
+from hil.config import load_config
+
+
+def make_drive(channel):
+    cfg = load_config("configs/drives/virtual-servo-inprocess.yaml",
+                      [f"drive.bus.channel={channel}"])
+    return open_drive(cfg)
+
+
+def test_echo_matches_and_a_mismatch_is_not_fresh():
+    drive = make_drive("sync-counter-test")
+    with drive:
+        drive.enable()
+        for _ in range(300):  # wraps the 1..240 counter
+            assert drive.sample().fresh
+            drive.command(0.0)
+        assert drive.stats["mismatched"] == 0
+        core = drive.companions[0].node._core
+        real = core.sample_values
+
+        def wrong_echo():
+            vals = real()
+            vals[(0x2004, 0)] = vals[(0x2004, 0)] % 240 + 1  # as if sampled at another SYNC
+            return vals
+
+        core.sample_values = wrong_echo
+        assert not drive.sample().fresh
+        assert drive.stats["mismatched"] == 1
+
+
+def test_skipped_cycles_advance_the_servo_plant():
+    drive = make_drive("sync-skip-test")
+    with drive:
+        drive.enable()
+        drive.sample()
+        plant = drive.companions[0].plant
+        steps0 = plant.t
+        drive.command(0.0)
+        drive.skip(25)
+        drive.sample()
+        # one normal period plus the 25 skipped, in one SYNC
+        assert round((plant.t - steps0) / plant.ts) == 26

@@ -39,6 +39,9 @@ def main(argv=None) -> int:
     ap.add_argument("--delay-source", default="fused", choices=("correlation", "echo", "fused"),
                     help="fused (default): the echo measures the round trip exactly across the "
                          "VM's 100 ms stalls, the correlation estimate fills in without it")
+    ap.add_argument("--drift-cutoff", type=float, default=1.0,
+                    help="controller.drift_cutoff_rad_s: corrects the plant/model velocity offset "
+                         "a stall leaves (default 1 rad/s)")
     ap.add_argument("--json", help="write the numbers here")
     args = ap.parse_args(argv)
     # python-can's socketcand client warns whenever a read splits a frame: routine, harmless
@@ -52,7 +55,11 @@ def main(argv=None) -> int:
     with servo_process("configs/drives/virtual-servo-hub.yaml", *servo_rt, hub=True) as (_, port):
         base = load_config(scenario_path("thesis7-self-correcting-sine"),
                            [f"duration_s={args.seconds}", "clock=realtime",
-                            f"controller.delay_source={args.delay_source}", *rt])
+                            f"controller.delay_source={args.delay_source}",
+                            f"controller.drift_cutoff_rad_s={args.drift_cutoff}",
+                            # the servo process stalls on its own too (VM pauses of ~100 ms):
+                            # ride through 250 cycles without feedback before the watchdog stops
+                            "safety.watchdog_cycles=250", *rt])
         d = load_config(f"{ROOT}/configs/drives/virtual-servo-hub.yaml",
                         [f"drive.bus.options.port={port}", "drive.feedback_timeout_s=0.0008"])
         cfg = dataclasses.replace(base, drive=d.drive, plant=d.plant)

@@ -80,8 +80,8 @@ def main(argv=None) -> int:
     checks = [("session median lateness <= 20 us", ours["median"] <= 20),
               ("session p99 lateness <= 500 us", ours["p99"] <= 500),
               (f"p99 ratio send_periodic/session = {ratio:.1f} >= 10", ratio >= 10)]
-    print(f"(missed cycles are VM stalls: a bare spin loop here sees pauses of up to ~100 ms;\n"
-          f" the session's outcome after them is reported above, not a target)")
+    print("(missed cycles are VM stalls: a bare spin loop here sees pauses of up to ~100 ms;\n"
+          " the session's outcome after them is reported above, not a target)")
     for text, ok in checks:
         print(f"{verdict(ok)}  {text}")
     if args.json:

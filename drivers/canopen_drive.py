@@ -572,7 +572,7 @@ class CanopenDrive(Drive):
         self._down(0x6040, 0, "<H", Cw.DISABLE_VOLTAGE)
         self._down(0x6040, 0, "<H", Cw.FAULT_RESET)
         t_end = time.monotonic() + self.enable_timeout_s
-        while (sw_st := self._statusword())[1] in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+        while self._statusword()[1] in (State.FAULT, State.FAULT_REACTION_ACTIVE):
             if time.monotonic() > t_end:
                 code = self._up(0x603F, 0, "<H", missing_ok=True) or 0
                 raise DriveFault(f"CANopen {self.where}: fault reset did not clear the fault "

@@ -1,7 +1,6 @@
 """The direct backend: the plant in-process, no bus. The fastest way to run the loop."""
 from __future__ import annotations
 
-import math
 
 from drivers.base import Drive, Feedback
 from virtual_servo.plant import plant_from_config

@@ -388,7 +388,7 @@ def test_tcp_nodelay_and_round_trip(hub, buses):
 
 
 def test_idle_hub_does_not_spin(hub, buses, raw_socks):
-    a, b = buses(hub), buses(hub)
+    buses(hub), buses(hub)  # two connected clients, idle
     s = raw_socks(hub)
     raw_handshake(s)                # one client still inside its grace
     c0 = time.process_time()

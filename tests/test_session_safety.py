@@ -1,6 +1,5 @@
 """Safety stops, signals and crash-safe recordings of a session (direct plant)."""
 import json
-import os
 import signal
 import subprocess
 import sys

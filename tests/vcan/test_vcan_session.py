@@ -9,7 +9,6 @@ from pathlib import Path
 
 import can
 import numpy as np
-import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from can_procs import servo_process  # noqa: E402

@@ -1,7 +1,7 @@
 """Build the Cython kernels. Every ``*.pyx`` under the import packages is compiled.
 
-Portable flags only: ``-O3`` without ``-march=native``. Set ``SMITH_HIL_NATIVE=1`` to add
-``-march=native`` for a local, non-distributable build.
+Portable flags only (``-O3``, no CPU-specific instruction sets), so the built extensions run
+on any x86-64 or ARM CPU of their platform.
 """
 import glob
 import os
@@ -12,8 +12,6 @@ from setuptools import Extension, setup
 
 PACKAGES = ("hil", "drivers", "estimator_cy", "virtual_servo")
 compile_args = ["-O3"]
-if os.environ.get("SMITH_HIL_NATIVE") == "1":
-    compile_args.append("-march=native")
 
 extensions = []
 for pkg in PACKAGES:

@@ -72,6 +72,9 @@ class DelayEstimator:
     def reason(self) -> str:
         """One of "ok", "warming_up", "flat", "weak", "ambiguous", "non_finite"."""
     @property
+    def reason_code(self) -> int:
+        """Index of :attr:`reason` in ``estimator_cy.reference.REASONS``."""
+    @property
     def peak_lag(self) -> int:
         """Integer lag of the maximum of r [samples]; -1 when undefined."""
     @property

@@ -606,6 +606,11 @@ cdef class DelayEstimator:
         return _REASONS[self._reason]
 
     @property
+    def reason_code(self):
+        """Index of :attr:`reason` in ``estimator_cy.reference.REASONS`` (cheap per sample)."""
+        return self._reason
+
+    @property
     def peak_lag(self):
         """Integer lag [samples] of the maximum of r in the last evaluation, -1 if undefined."""
         return self.min_lag + self._peak if self._peak >= 0 else -1

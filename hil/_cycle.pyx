@@ -21,12 +21,17 @@ from estimator_cy._control cimport RobotSide, MasterSide, DelayShaper
 from estimator_cy._rng cimport gauss, uniform
 import numpy as np
 
+from estimator_cy.reference import REASONS as ESTIMATOR_REASONS
+
 COLUMNS = ("t", "x_ref", "v_ref", "x", "v", "x_fb", "x_pred", "u", "u_f", "y_f", "d_cdob",
            "rtt_true", "rtt_est", "est_r", "f_applied", "f_dis", "f_ext", "f_ext_est")
 EXTRA_COLUMNS = ("rtt_corr", "rtt_echo", "est_reason", "fresh", "lateness_s", "fwd_age")
 ALL_COLUMNS = COLUMNS + EXTRA_COLUMNS
-REASONS = ("ok", "warming_up", "flat", "weak", "ambiguous", "non_finite", "contact", "off")
-_REASON_CODE = {name: i for i, name in enumerate(REASONS)}
+# the estimator's gate reasons, then the two this loop adds
+REASONS = ESTIMATOR_REASONS + ("contact", "off")
+DEF R_CONTACT = 6
+DEF R_OFF = 7
+assert len(ESTIMATOR_REASONS) == R_CONTACT
 
 DEF C_T = 0
 DEF C_XREF = 1
@@ -180,7 +185,7 @@ cdef class LoopCore:
     cdef public int stop_code
     cdef public double contact_threshold
     cdef public Py_ssize_t contact_hold, contact_left, window
-    cdef public double u_d, fixed_delay, last_echo_rtt
+    cdef public double u_d, fixed_delay
     cdef public int64_t applied_seq, echo_seq
     cdef public Py_ssize_t echo_age
     cdef public int low_conf_policy
@@ -242,7 +247,6 @@ cdef class LoopCore:
         self.applied_seq = -1
         self.echo_seq = -1
         self.echo_age = 0
-        self.last_echo_rtt = NAN
         self.fb_x = NAN
         self.fb_v = 0.0
         self.fb_fext = 0.0
@@ -266,7 +270,7 @@ cdef class LoopCore:
         cdef double fb[4]
         cdef double cmd[2]
         cdef double rtt_echo = NAN, rtt_corr = NAN, r = NAN, delay, f, x_fb, v_fb, lag
-        cdef double reason = 7.0
+        cdef double reason = R_OFF
         cdef bint accept, contact
         cdef RobotSide robot = self.robot
         cdef MasterSide master = self.master
@@ -294,7 +298,6 @@ cdef class LoopCore:
             self.fb_fext = self.backward.out[2]
             self.echo_seq = <int64_t>self.backward.out[3]
             if self.echo_seq >= 0:
-                self.last_echo_rtt = (k - self.echo_seq - 1) * self.ts
                 self.echo_age = 0
         else:
             self.echo_age += 1
@@ -312,9 +315,9 @@ cdef class LoopCore:
             lag = self.estimator.update(master.u_fe, master.y_fe)
             r = self.estimator.r_max
             rtt_corr = lag * self.ts
-            reason = _REASON_CODE.get(self.estimator.reason, 7)
+            reason = self.estimator.reason_code
             if self.contact_left > 0:
-                reason = 6.0
+                reason = R_CONTACT
         if self.contact_left > 0:
             self.pend_clean = 0
         elif self.pend_clean < self.pend_len:

@@ -23,7 +23,7 @@ cdef class MasterSide:
     cdef public double x_m, v_m, zc, ufp, um, uf, x_d, v_d
     cdef public double u, u_prev, u_prev2
     cdef public double x_pred, v_pred, d_cdob, u_f, y_f
-    cdef public double dither_std, dither, hp_a, hpu, hpy, hp_u_prev, hp_y_prev, u_fe, y_fe
+    cdef public double dither_std, dither
     cdef unsigned long long rng
     cdef public double drift_a, dv_est
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil
@@ -34,5 +34,4 @@ cdef class MasterSide:
 
 cdef class DelayShaper:
     cdef public double value, target, max_step, lo, hi
-    cdef public double lam, lead, ts, s0, st, sr, stt, str_, slope, min_weight
     cdef double update(self, double raw, bint accept) noexcept nogil

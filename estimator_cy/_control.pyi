@@ -45,14 +45,12 @@ class MasterSide:
     u: float
     u_f: float
     y_f: float
-    u_fe: float
-    y_fe: float
     dither: float
     dv_est: float
     def __init__(self, kind: int, ts: float, mass_kg: float, kp: float, kv: float,
                  cdob_cutoff_rad_s: float, history_s: float, velocity_cutoff_rad_s: float = ...,
                  match_velocity_filter: bool = ..., dither_N: float = ...,
-                 prewhiten_rad_s: float = ..., seed: int = ...,
+                 seed: int = ...,
                  drift_cutoff_rad_s: float = ...) -> None: ...
     def reset(self) -> None: ...
     def model_history(self, delay_s: float) -> tuple[float, float]:
@@ -64,10 +62,9 @@ class MasterSide:
         """Advance the models over missed cycles with u held."""
 
 class DelayShaper:
-    """Hold, (optionally) extrapolate and rate-limit a raw delay estimate [s]."""
+    """Hold and rate-limit a raw delay estimate [s]."""
     value: float
     target: float
-    slope: float
     def __init__(self, initial_s: float, max_rate_s_per_s: float, ts: float, lo: float = ...,
-                 hi: float = ..., trend_tau_s: float = ..., lead_s: float = ...) -> None: ...
+                 hi: float = ...) -> None: ...
     def py_update(self, raw: float, accept: bool = ...) -> float: ...

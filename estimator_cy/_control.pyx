@@ -127,8 +127,7 @@ cdef class MasterSide:
     def __init__(self, int kind, double ts, double mass_kg, double kp, double kv,
                  double cdob_cutoff_rad_s, double history_s, double velocity_cutoff_rad_s=1000.0,
                  bint match_velocity_filter=True, double dither_N=0.0,
-                 double prewhiten_rad_s=0.0, unsigned long long seed=0,
-                 double drift_cutoff_rad_s=0.0):
+                 unsigned long long seed=0, double drift_cutoff_rad_s=0.0):
         if kind not in (0, 1, 2, 3):
             raise ValueError(f"kind must be 0..3, got {kind}")
         self.kind = kind
@@ -143,7 +142,6 @@ cdef class MasterSide:
         self.av = lpf_coefficient(velocity_cutoff_rad_s, ts)
         self.dither_std = dither_N
         self.drift_a = lpf_coefficient(drift_cutoff_rad_s, ts) if drift_cutoff_rad_s > 0 else 0.0
-        self.hp_a = 1.0 / (1.0 + prewhiten_rad_s * ts) if prewhiten_rad_s > 0.0 else 1.0
         self.rng = seed * <uint64_t>0x2545F4914F6CDD1D + <uint64_t>0x9E37
         self.hist_len = <Py_ssize_t>(history_s / ts) + 2
         self.hist_x = np.zeros(self.hist_len)
@@ -172,8 +170,6 @@ cdef class MasterSide:
         self.u_f = 0.0
         self.y_f = 0.0
         self.dither = 0.0
-        self.hpu = self.hpy = self.hp_u_prev = self.hp_y_prev = 0.0
-        self.u_fe = self.y_fe = 0.0
         self.dv_est = 0.0
 
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil:
@@ -227,18 +223,6 @@ cdef class MasterSide:
             self.u_f = self.uf
         else:
             self.u_f = self.ufp
-        # Estimator inputs: the same first-order high-pass on both (keeps the lag, removes
-        # the slow trend that makes Pearson correlation blind to shifts).
-        if self.hp_a < 1.0:
-            self.hpu = self.hp_a * (self.hpu + self.u_f - self.hp_u_prev)
-            self.hpy = self.hp_a * (self.hpy + self.y_f - self.hp_y_prev)
-            self.hp_u_prev = self.u_f
-            self.hp_y_prev = self.y_f
-            self.u_fe = self.hpu
-            self.y_fe = self.hpy
-        else:
-            self.u_fe = self.u_f
-            self.y_fe = self.y_f
         # Prediction.
         if self.kind == 1 or self.kind == 3:
             dsamp = delay_s / ts
@@ -294,64 +278,29 @@ cdef class MasterSide:
 
 
 cdef class DelayShaper:
-    """Gate, hold, extrapolate and rate-limit a raw delay estimate [s] for the Smith predictor.
+    """Gate, hold and rate-limit a raw delay estimate [s] before it reaches the Smith predictor.
 
-    update(raw, accept): accepted finite raw values (clamped to [lo, hi]) enter an exponentially
-    weighted linear fit over time (time constant ``trend_tau_s``); the target is the fit's value
-    now plus its slope times ``lead_s`` — a correlation window estimates the delay about half a
-    window ago, so the lead brings it to the present. Without a fit (``trend_tau_s`` = 0) the
-    target is the raw value. Rejected or non-finite raw values hold the last target. The output
-    moves toward the target by at most ``max_rate_s_per_s * ts`` per step.
+    update(raw, accept): when accept and raw is finite, raw (clamped to [lo, hi]) becomes the
+    target; otherwise the last target is held. The output moves toward the target by at most
+    ``max_rate_s_per_s * ts`` per step.
     """
 
     def __init__(self, double initial_s, double max_rate_s_per_s, double ts, double lo=0.0,
-                 double hi=1e9, double trend_tau_s=0.0, double lead_s=0.0):
+                 double hi=1e9):
         self.value = initial_s
         self.target = initial_s
         self.max_step = max_rate_s_per_s * ts
         self.lo = lo
         self.hi = hi
-        self.ts = ts
-        self.lam = 1.0 - ts / trend_tau_s if trend_tau_s > 0.0 else 0.0
-        self.lead = lead_s
-        self.min_weight = 0.2 * trend_tau_s / ts if trend_tau_s > 0.0 else 0.0
-        self.s0 = self.st = self.sr = self.stt = self.str_ = 0.0
-        self.slope = 0.0
 
     cdef double update(self, double raw, bint accept) noexcept nogil:
-        cdef double step, a, lam = self.lam, h = self.ts, den, icpt
-        if lam > 0.0:
-            # Decay, then move the time origin to now (older samples at negative times).
-            self.s0 *= lam
-            self.st = lam * self.st
-            self.sr *= lam
-            self.stt *= lam
-            self.str_ *= lam
-            self.stt = self.stt - 2.0 * h * self.st + h * h * self.s0
-            self.str_ = self.str_ - h * self.sr
-            self.st = self.st - h * self.s0
+        cdef double step
         if accept and isfinite(raw):
             if raw < self.lo:
                 raw = self.lo
             if raw > self.hi:
                 raw = self.hi
-            if lam > 0.0:
-                self.s0 += 1.0
-                self.sr += raw
-                den = self.s0 * self.stt - self.st * self.st
-                if self.s0 >= self.min_weight and den > 1e-30:
-                    self.slope = (self.s0 * self.str_ - self.st * self.sr) / den
-                    icpt = (self.sr - self.slope * self.st) / self.s0
-                    self.target = icpt + self.slope * self.lead
-                else:
-                    self.slope = 0.0
-                    self.target = raw
-            else:
-                self.target = raw
-            if self.target < self.lo:
-                self.target = self.lo
-            if self.target > self.hi:
-                self.target = self.hi
+            self.target = raw
         step = self.target - self.value
         if step > self.max_step:
             step = self.max_step

@@ -312,7 +312,7 @@ cdef class LoopCore:
         elif self.contact_left > 0:
             self.contact_left -= 1
         if self.estimate:
-            lag = self.estimator.update(master.u_fe, master.y_fe)
+            lag = self.estimator.update(master.u_f, master.y_f)
             r = self.estimator.r_max
             rtt_corr = lag * self.ts
             reason = self.estimator.reason_code
@@ -444,7 +444,7 @@ cdef class LoopCore:
             self.contact_left = hold
         if self.estimate:
             for i in range(m):
-                self.estimator.update(self.master.u_fe, self.master.y_fe)
+                self.estimator.update(self.master.u_f, self.master.y_f)
         for k in range(self.k, stop):
             row = k % self.rec.shape[0]
             for j in range(NCOL):

@@ -186,11 +186,7 @@ class EstimatorConfig:
     max_rate_s_per_s: float = num(0.5, 0.0, lo_open=True, unit="s/s",
                                   doc="rate limit of the delay fed to the Smith predictor")
     match_velocity_filter: bool = True
-    trend_tau_s: float = num(0.0, 0.0, unit="s", doc="time constant of the linear trend fit, 0 = off")
-    lead_s: float = num(-1.0, -1.0, unit="s", doc="extrapolate the trend this far; -1 = half a window")
     excitation_N: float = num(0.0, 0.0, unit="N", doc="std of a seeded white dither added to u")
-    prewhiten_rad_s: float = num(0.0, 0.0, unit="rad/s",
-                                 doc="high-pass both estimator inputs at this cutoff, 0 = off")
     observe: bool = False  # run the estimator (recorded) even when the controller does not use it
 
 

@@ -127,18 +127,15 @@ class Session:
         self.robot = RobotSide(ts, r.mass_kg, r.velocity_cutoff_rad_s, r.dob_cutoff_rad_s, r.dob,
                                r.rfob.bias_force_N, r.rfob.bias_ripple_N,
                                r.rfob.bias_ripple_period_m, r.rfob.viscous_Ns_per_m)
-        c = cfg.controller
+        c, e = cfg.controller, cfg.estimator
+        estimating = needs_estimator(cfg)
         self.master = MasterSide(KINDS[c.kind], ts, c.mass_kg, c.kp, c.kv, c.cdob_cutoff_rad_s,
-                                 c.history_s, r.velocity_cutoff_rad_s,
-                                 cfg.estimator.match_velocity_filter,
-                                 cfg.estimator.excitation_N if needs_estimator(cfg) else 0.0,
-                                 cfg.estimator.prewhiten_rad_s, cfg.seed,
+                                 c.history_s, r.velocity_cutoff_rad_s, e.match_velocity_filter,
+                                 e.excitation_N if estimating else 0.0, cfg.seed,
                                  c.drift_cutoff_rad_s)
-        e = cfg.estimator
-        lead = e.window_s / 2.0 if e.lead_s < 0 else e.lead_s
         self.shaper = DelayShaper(c.smith_delay_s, e.max_rate_s_per_s, ts, e.min_lag_s,
-                                  min(e.max_lag_s, c.history_s), e.trend_tau_s, lead)
-        self.estimator = make_estimator(cfg) if needs_estimator(cfg) else None
+                                  min(e.max_lag_s, c.history_s))
+        self.estimator = make_estimator(cfg) if estimating else None
         self.rec = np.full((min(n, RECORD_ROWS), len(ALL_COLUMNS)), np.nan)
         s = cfg.safety
         adaptive = c.kind == "smith_adaptive"

@@ -42,6 +42,13 @@ class DriveFault(DriveError):
         self.error_code = error_code
 
 
+def check_heartbeat_times(period_s: float, timeout_s: float, prefix: str = "") -> None:
+    """A heartbeat consumer's timeout [s] must exceed the producer period [s] (0 = no heartbeat)."""
+    if period_s > 0 and timeout_s <= period_s:
+        raise ValueError(f"{prefix}heartbeat_timeout_s ({timeout_s} s) must exceed "
+                         f"{prefix}heartbeat_period_s ({period_s} s)")
+
+
 @dataclass(slots=True)
 class Feedback:
     """One cycle's drive state, sampled at the cycle boundary.

@@ -40,7 +40,8 @@ import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers import pdo_layout as L
-from drivers.base import Drive, DriveError, DriveFault, DriveTimeout, Feedback
+from drivers.base import (Drive, DriveError, DriveFault, DriveTimeout, Feedback,
+                          check_heartbeat_times)
 from drivers.cia402 import AUTOMATIC, Cw, Mode, State, controlword_path, state_from_statusword
 
 log = logging.getLogger("drivers.canopen")
@@ -138,9 +139,7 @@ class CanopenDrive(Drive):
         super().__init__(sample_time_s, force_limit_N)
         if not rated_force_N > 0 or not counts_per_m > 0:
             raise ValueError("rated_force_N and counts_per_m must be > 0")
-        if heartbeat_period_s > 0 and heartbeat_timeout_s <= heartbeat_period_s:
-            raise ValueError(f"drive.heartbeat_timeout_s ({heartbeat_timeout_s} s) must exceed "
-                             f"drive.heartbeat_period_s ({heartbeat_period_s} s)")
+        check_heartbeat_times(heartbeat_period_s, heartbeat_timeout_s, "drive.")
         self.bus_cfg = bus_cfg
         self.node_id = int(node_id)
         self.rated_force_N = float(rated_force_N)

@@ -54,7 +54,8 @@ from binascii import crc_hqx
 from collections import deque
 
 from drivers import serial_protocol as P
-from drivers.base import Drive, DriveError, DriveFault, DriveTimeout, Feedback
+from drivers.base import (Drive, DriveError, DriveFault, DriveTimeout, Feedback,
+                          check_heartbeat_times)
 from drivers.cia402 import AUTOMATIC, Cw, Mode, State, controlword_path, state_from_statusword
 
 log = logging.getLogger("drivers.serial")
@@ -149,9 +150,7 @@ class SerialDrive(Drive):
             raise ValueError("rated_force_N and counts_per_m must be > 0")
         if not feedback_timeout_s > 0 or not sdo_timeout_s > 0:
             raise ValueError("feedback_timeout_s and sdo_timeout_s must be > 0")
-        if heartbeat_period_s > 0 and heartbeat_timeout_s <= heartbeat_period_s:
-            raise ValueError(f"heartbeat_timeout_s ({heartbeat_timeout_s} s) must exceed "
-                             f"heartbeat_period_s ({heartbeat_period_s} s)")
+        check_heartbeat_times(heartbeat_period_s, heartbeat_timeout_s, "drive.")
         self.port = port
         self.baudrate = int(baudrate)
         self.rated_force_N = float(rated_force_N)

@@ -736,6 +736,18 @@ class StreamDecoder:
             start = z + 1
 
     # -- internals ---------------------------------------------------------
+    def _reject(self, exc: "SerialProtocolError", frame) -> None:
+        """Count a dropped frame under its error kind; its bytes are discarded."""
+        if isinstance(exc, CrcError):
+            self.crc_errors += 1
+        elif isinstance(exc, FramingError):
+            self.framing_errors += 1
+        elif isinstance(exc, UnknownMessageType):
+            self.unknown_type += 1
+        else:
+            self.protocol_errors += 1
+        self.bytes_discarded += len(frame)
+
     def _overlong(self, nbytes: int) -> None:
         self.overlong_frames += 1
         self.framing_errors += 1
@@ -779,17 +791,8 @@ class StreamDecoder:
         try:
             raw = cobs_decode(frame)
             mtype, seq = _check_raw(raw)
-        except CrcError:
-            self.crc_errors += 1
-            self.bytes_discarded += len(frame)
-            return
-        except FramingError:
-            self.framing_errors += 1
-            self.bytes_discarded += len(frame)
-            return
-        except ProtocolError:
-            self.protocol_errors += 1
-            self.bytes_discarded += len(frame)
+        except SerialProtocolError as exc:
+            self._reject(exc, frame)
             return
         last = self._last_seq
         if last is not None and mtype not in _SESSION_START:
@@ -802,13 +805,8 @@ class StreamDecoder:
         self._last_seq = seq
         try:
             msg = _parse(mtype, raw, seq)
-        except UnknownMessageType:
-            self.unknown_type += 1
-            self.bytes_discarded += len(frame)
-            return
-        except ProtocolError:
-            self.protocol_errors += 1
-            self.bytes_discarded += len(frame)
+        except SerialProtocolError as exc:
+            self._reject(exc, frame)
             return
         self.frames_ok += 1
         out.append((seq, msg))

@@ -607,6 +607,13 @@ def validate(cfg: RunConfig, origin_of=lambda key: None) -> None:
         fail("plant.initial_position_m", "starts outside the soft position limits")
     if cfg.drive.kind == "canopen" and not cfg.drive.bus.interface:
         fail("drive.bus.interface", "a canopen drive needs a python-can interface")
+    if cfg.drive.kind in ("canopen", "serial"):
+        from drivers.base import check_heartbeat_times
+
+        try:
+            check_heartbeat_times(cfg.drive.heartbeat_period_s, cfg.drive.heartbeat_timeout_s)
+        except ValueError as exc:
+            fail("drive.heartbeat_timeout_s", str(exc))
 
 
 def profile_bounds(prof: DelayProfileConfig, key: str = "", origin_of=lambda key: None) -> tuple[float, float]:

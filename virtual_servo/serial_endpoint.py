@@ -71,6 +71,7 @@ from collections import deque
 from urllib.parse import urlsplit
 
 from drivers import serial_protocol as P
+from drivers import pdo_layout as L
 from drivers.cia402 import Mode, State, supported_modes_bits
 from virtual_servo.drive_core import DriveCoreView, ErrorClass, VirtualDriveCore
 
@@ -80,17 +81,13 @@ log = logging.getLogger("virtual_servo.serial")
 IDENTITY = {"vendor_id": 0x534D4854, "product_code": 0x00000402, "revision": 0x00010000,
             "serial_number": 0x00000001}
 
-EC_SYNC_LOST = 0x8130
+EC_SYNC_LOST = L.EC_HEARTBEAT  # no SYNC on the serial link: a life-guard error (0x8130)
 EC_FORCED = 0xFF00
-ERR_REG_GENERIC = 0x01
-ERR_REG_CURRENT = 0x02
-ERR_REG_COMMUNICATION = 0x10
-ERR_REG_MANUFACTURER = 0x80
 #: error register (0x1001) classes, first match wins (see VirtualDriveCore.error_register)
 ERROR_CLASSES: tuple[ErrorClass, ...] = (
-    (0xF000, (0x2000,), ERR_REG_CURRENT),
-    (0xFF00, (0x8100,), ERR_REG_COMMUNICATION),
-    (0xFF00, (0xFF00,), ERR_REG_MANUFACTURER),
+    (0xF000, (0x2000,), L.ERR_REG_CURRENT),
+    (0xFF00, (0x8100,), L.ERR_REG_COMMUNICATION),
+    (0xFF00, (0xFF00,), L.ERR_REG_MANUFACTURER),
 )
 
 ABORT_READ_ONLY = 0x06010002

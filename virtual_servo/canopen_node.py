@@ -503,6 +503,17 @@ class VirtualServoNode(DriveCoreView):
 
 
 # -- stand-alone servo ----------------------------------------------------------------------
+def node_from_config(cfg, bus: can.BusABC) -> VirtualServoNode:
+    """The virtual servo node of ``cfg`` (a :class:`hil.config.RunConfig`) on ``bus``, with a
+    fresh plant from ``cfg.plant``."""
+    from virtual_servo.plant import plant_from_config
+
+    d = cfg.drive
+    plant = plant_from_config(cfg.plant, cfg.sample_time_s, cfg.seed)
+    return VirtualServoNode(bus, d.node_id, plant, cfg.sample_time_s, d.rated_force_N,
+                            d.counts_per_m, heartbeat_period_s=d.heartbeat_period_s)
+
+
 def run_servo(cfg, *, bus: can.BusABC | None = None, stop_event: threading.Event | None = None,
               ready_callback=None, out=None) -> int:
     """Run a virtual servo node for ``cfg`` (a :class:`hil.config.RunConfig`) until
@@ -513,10 +524,8 @@ def run_servo(cfg, *, bus: can.BusABC | None = None, stop_event: threading.Event
     ``ready_callback(node)``. Returns 0.
     """
     from drivers.canopen_drive import bus_description, open_bus
-    from virtual_servo.plant import plant_from_config
 
     d = cfg.drive
-    plant = plant_from_config(cfg.plant, cfg.sample_time_s, cfg.seed)
     own = bus is None
     if own:
         bus = open_bus(d.bus)
@@ -527,8 +536,7 @@ def run_servo(cfg, *, bus: can.BusABC | None = None, stop_event: threading.Event
             old_handlers[sig] = signal.signal(sig, lambda *_: stop.set())
     node = None
     try:
-        node = VirtualServoNode(bus, d.node_id, plant, cfg.sample_time_s, d.rated_force_N,
-                                d.counts_per_m, heartbeat_period_s=d.heartbeat_period_s)
+        node = node_from_config(cfg, bus)
         print(f"servo node {d.node_id} ready on {bus_description(d.bus)} "
               f"(Ts {cfg.sample_time_s * 1e3:g} ms, rated {d.rated_force_N:g} N)",
               file=out or sys.stdout, flush=True)

@@ -17,15 +17,11 @@ class InProcessCanServo:
 
     def start(self) -> None:
         from drivers.canopen_drive import open_bus
-        from virtual_servo.canopen_node import VirtualServoNode
-        from virtual_servo.plant import plant_from_config
+        from virtual_servo.canopen_node import node_from_config
 
-        cfg, d = self.cfg, self.cfg.drive
-        self.plant = plant_from_config(cfg.plant, cfg.sample_time_s, cfg.seed)
-        self.bus = open_bus(d.bus)
-        self.node = VirtualServoNode(self.bus, d.node_id, self.plant, cfg.sample_time_s,
-                                     d.rated_force_N, d.counts_per_m,
-                                     heartbeat_period_s=d.heartbeat_period_s)
+        self.bus = open_bus(self.cfg.drive.bus)
+        self.node = node_from_config(self.cfg, self.bus)
+        self.plant = self.node.plant
 
     def truth(self) -> dict:
         p = self.plant

@@ -17,10 +17,12 @@ FORWARD_WIDTH = 2  # u [N], sequence number
 BACKWARD_WIDTH = 4  # x [m], v [m/s], f_ext_est [N], echo sequence number
 
 
-def profile_values(prof: DelayProfileConfig, t: np.ndarray, part: str = "rtt") -> np.ndarray:
+def profile_values(prof: DelayProfileConfig, t: np.ndarray, part: str = "rtt",
+                   table: dict | None = None) -> np.ndarray:
     """Delay [s] of ``prof`` at send times ``t`` [s].
 
-    ``part`` selects what a trace file gives: ``rtt`` (round trip), ``forward`` or ``backward``.
+    ``part`` selects what a trace file gives: ``rtt`` (round trip), ``forward`` or ``backward``;
+    ``table`` is the trace already read (otherwise the file is read).
     """
     t = np.asarray(t, dtype=float)
     if prof.kind == "constant":
@@ -30,7 +32,8 @@ def profile_values(prof: DelayProfileConfig, t: np.ndarray, part: str = "rtt") -
     if prof.kind == "sine":
         return prof.offset_s + prof.amplitude_s * np.sin(2.0 * math.pi * prof.frequency_hz * t
                                                           + prof.phase_rad)
-    table = read_trace(prof.file)
+    if table is None:
+        table = read_trace(prof.file)
     if part == "rtt":
         col = table["forward"] + table["backward"] if "forward" in table else table["rtt"]
     elif "forward" in table:
@@ -62,7 +65,9 @@ def one_way_delays(cfg: LinkConfig, t: np.ndarray) -> tuple[np.ndarray, np.ndarr
     if cfg.round_trip is not None:
         rt = cfg.round_trip
         if rt.kind == "trace":
-            return profile_values(rt, t, "forward"), profile_values(rt, t, "backward")
+            table = read_trace(rt.file)
+            return (profile_values(rt, t, "forward", table),
+                    profile_values(rt, t, "backward", table))
         half = profile_values(rt, t) / 2.0
         return half, half.copy()
     if cfg.forward is not None:

@@ -18,7 +18,7 @@ import time
 from _common import ROOT, scenario_path, table, verdict
 
 sys.path.insert(0, f"{ROOT}/tests")
-from can_procs import servo_process  # noqa: E402
+from servo_procs import servo_process  # noqa: E402
 
 from hil.config import load_config  # noqa: E402
 from hil.session import Session  # noqa: E402
@@ -50,7 +50,8 @@ def main(argv=None) -> int:
     ok = r >= 10 and out == "completed"
     ok_all &= ok
     rows.append(["in-process, hilsync bus", out, f"{r:.1f}x", ">= 10x", verdict(ok)])
-    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as (_, port):
+    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as hub:
+        port = hub.hub_port
         r, out = ratio(drive("virtual-servo-hub.yaml", f"drive.bus.options.port={port}"))
     ok = r >= 2 and out == "completed"
     ok_all &= ok

@@ -21,7 +21,7 @@ from _common import ROOT, scenario_path, table, verdict
 
 sys.path.insert(0, f"{ROOT}/tests")
 sys.path.insert(0, f"{ROOT}/bench")
-from can_procs import servo_process  # noqa: E402
+from servo_procs import servo_process  # noqa: E402
 from realtime_clock import bench_send_periodic  # noqa: E402
 
 from hil.config import load_config  # noqa: E402
@@ -52,7 +52,8 @@ def main(argv=None) -> int:
     if args.priority:  # the servo process (and its hub thread) gets the other CPU
         servo_rt = ["--set", f"realtime.priority={max(1, args.priority - 10)}",
                     "--set", f"realtime.cpu={0 if args.cpu == 1 else -1}"]
-    with servo_process("configs/drives/virtual-servo-hub.yaml", *servo_rt, hub=True) as (_, port):
+    with servo_process("configs/drives/virtual-servo-hub.yaml", *servo_rt, hub=True) as hub:
+        port = hub.hub_port
         base = load_config(scenario_path("thesis7-self-correcting-sine"),
                            [f"duration_s={args.seconds}", "clock=realtime",
                             f"controller.delay_source={args.delay_source}",

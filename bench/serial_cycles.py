@@ -17,54 +17,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import selectors
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 
 from _common import ROOT, scenario_path, table, verdict
 
-from drivers.serial_drive import SerialDrive
-from hil.config import load_config
-from hil.session import Session
+sys.path.insert(0, f"{ROOT}/tests")
+from servo_procs import servo_process  # noqa: E402
+
+from drivers.serial_drive import SerialDrive  # noqa: E402
+from hil.config import load_config  # noqa: E402
+from hil.session import Session  # noqa: E402
 
 PTY_YAML = os.path.join(ROOT, "configs", "drives", "virtual-servo-pty.yaml")
 TCP_YAML = os.path.join(ROOT, "configs", "drives", "virtual-servo-tcp.yaml")
 TARGET = 5.0
-
-
-def start_servo(drive_yaml: str, overrides=()) -> tuple[subprocess.Popen, str]:
-    """``hil servo`` in its own process; returns (process, URL a master opens)."""
-    hil = os.path.join(os.path.dirname(sys.executable), "hil")
-    cmd = [hil] if os.path.exists(hil) else [sys.executable, "-m", "hil.cli.main"]
-    cmd += ["servo", drive_yaml] + [a for o in overrides for a in ("--set", o)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    line, deadline = b"", time.monotonic() + 20
-    while b"\n" not in line:
-        if time.monotonic() > deadline or proc.poll() is not None:
-            proc.kill()
-            raise SystemExit(f"servo did not start: {line!r}")
-        if sel.select(0.1):
-            line += os.read(proc.stdout.fileno(), 4096)
-    sel.close()
-    words = line.split(b"\n")[0].decode().split()
-    if words[:2] == ["servo", "pty"]:
-        return proc, words[2]
-    return proc, "socket://" + words[-1]  # servo listening on HOST:PORT
-
-
-def stop_servo(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5)
-    proc.stdout.close()
 
 
 def pty_ceiling(n: int = 5000) -> float:
@@ -145,8 +114,8 @@ def main(argv=None) -> int:
             ("tcp", TCP_YAML, ("drive.port=socket://127.0.0.1:0",))):
         dcfg = load_config(yaml_path)
         cfg = dataclasses.replace(base, drive=dcfg.drive, plant=dcfg.plant)
-        proc, url = start_servo(yaml_path, overrides)
-        try:
+        with servo_process(yaml_path, *[a for o in overrides for a in ("--set", o)]) as servo:
+            url = servo.url
             for case, fn in (("drive cycles (sample + command)", drive_cycles),
                              ("session thesis7 (estimator, recording)", session_ratio)):
                 vals = []
@@ -165,8 +134,6 @@ def main(argv=None) -> int:
                              f"{statistics.median(vals):.1f}x",
                              f">= {TARGET:g}x" if gate else "(info)",
                              verdict(ok) if gate else ""])
-        finally:
-            stop_servo(proc)
     ceiling = pty_ceiling()
     print(f"serial lockstep at 1 kHz, {args.seconds:g} s simulated per run, "
           f"best of {args.repeat}, servo in its own process")

@@ -16,7 +16,7 @@ import can
 import numpy as np
 import pytest
 
-from can_procs import servo_process
+from servo_procs import servo_process
 from hil.config import load_config
 from hil.recorder import read_samples
 from hil.scenarios import resolve
@@ -72,8 +72,8 @@ def test_wrong_node_id_gives_a_clear_error_within_the_sdo_timeout():
 
 @pytest.mark.slow
 def test_servo_in_a_separate_process_over_the_loopback_hub(tmp_path):
-    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as (proc, port):
-        base, cfg = with_drive("virtual-servo-hub.yaml", f"drive.bus.options.port={port}",
+    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as hub:
+        base, cfg = with_drive("virtual-servo-hub.yaml", f"drive.bus.options.port={hub.hub_port}",
                                duration=3)
         res = Session(cfg, out_dir=tmp_path).run()
     direct = Session(base).run()
@@ -85,10 +85,12 @@ def test_servo_in_a_separate_process_over_the_loopback_hub(tmp_path):
 
 @pytest.mark.slow
 def test_servo_killed_mid_run_stops_safely_with_recording_intact(tmp_path):
-    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as (proc, port):
+    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as hub:
+        port = hub.hub_port
         # the servo process also runs the hub: kill a separate servo instead, keep the hub
         with servo_process("configs/drives/virtual-servo-hub.yaml", "--set", "drive.node_id=6",
-                           "--set", f"drive.bus.options.port={port}") as (servo, _):
+                           "--set", f"drive.bus.options.port={port}") as second:
+            servo = second.proc
             _, cfg = with_drive("virtual-servo-hub.yaml", f"drive.bus.options.port={port}",
                                 "drive.node_id=6", duration=30)
             session = Session(cfg, out_dir=tmp_path)
@@ -115,7 +117,8 @@ def test_servo_killed_mid_run_stops_safely_with_recording_intact(tmp_path):
 
 @pytest.mark.slow
 def test_garbage_on_the_hub_does_not_disturb_a_session(tmp_path):
-    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as (proc, port):
+    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as hub:
+        port = hub.hub_port
         _, cfg = with_drive("virtual-servo-hub.yaml", f"drive.bus.options.port={port}",
                             duration=2)
         junk = socket.create_connection(("127.0.0.1", port))
@@ -148,10 +151,11 @@ def test_signal_during_realtime_run_against_servo_process_disables_the_drive(tmp
     import json
     import subprocess
 
-    from can_procs import HIL, ROOT
+    from servo_procs import HIL, ROOT
     from drivers.cia402 import State
 
-    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as (_, port):
+    with servo_process("configs/drives/virtual-servo-hub.yaml", hub=True) as hub:
+        port = hub.hub_port
         out = tmp_path / "run"
         proc = subprocess.Popen(
             [HIL, "run", "thesis7-self-correcting-sine", "--realtime", "--quiet", "--no-plots",

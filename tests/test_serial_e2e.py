@@ -11,15 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import selectors
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from servo_procs import servo_process
 
 from drivers.direct import DirectDrive
 from hil.config import load_config
@@ -45,40 +43,13 @@ class PerMilleDirect(DirectDrive):
         super()._command(round(force_N * 1000.0 / r) * r / 1000.0)
 
 
-def start_servo(drive_yaml: Path, log_path: Path, timeout: float = 20.0):
-    """``hil servo DRIVE.yaml`` in its own process (stderr to ``log_path``); returns (process,
-    printed pty path)."""
-    cmd = [str(HIL) if HIL.exists() else sys.executable, "servo", str(drive_yaml)]
-    if not HIL.exists():
-        cmd[1:1] = ["-m", "hil.cli.main"]
-    with open(log_path, "wb") as err:
-        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=err,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout
-    line = b""
-    while b"\n" not in line:
-        if time.monotonic() > deadline or proc.poll() is not None:
-            proc.kill()
-            proc.wait(5)
-            raise RuntimeError(f"servo did not start: {line!r} {log_path.read_text()!r}")
-        if sel.select(0.1):
-            line += os.read(proc.stdout.fileno(), 4096)
-    sel.close()
-    words = line.split(b"\n")[0].decode().split()
-    assert words[:2] == ["servo", "pty"], line
-    return proc, words[2]
-
-
 @pytest.mark.slow
 def test_self_correcting_scenario_over_a_pty_matches_direct(tmp_path):
     base = load_config(SCENARIO, OVERRIDES)
     drive_cfg = load_config(DRIVE_YAML, [o for o in OVERRIDES if o.startswith("drive.")])
     serial_cfg = dataclasses.replace(base, drive=drive_cfg.drive, plant=drive_cfg.plant)
-    log_path = tmp_path / "servo.log"
-    proc, pty_path = start_servo(DRIVE_YAML, log_path)
-    try:
+    with servo_process(DRIVE_YAML) as servo:
+        pty_path = servo.url
         session = Session(serial_cfg, out_dir=tmp_path / "serial",
                           drive_kwargs={"port": pty_path})
         r = session.run()
@@ -92,15 +63,7 @@ def test_self_correcting_scenario_over_a_pty_matches_direct(tmp_path):
         for o in OVERRIDES:
             cmd += ["--set", o]
         cli = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
-    finally:
-        proc.terminate()
-        try:
-            rc = proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            rc = proc.wait(5)
-        proc.stdout.close()
-    assert rc == 0, log_path.read_text()  # SIGTERM: a clean stop
+    assert servo.returncode == 0, servo.output  # SIGTERM: a clean stop
     assert r.outcome == "completed", r.stop_reason
     assert r.summary["cycles"] == base.cycles
     assert link["feedback_timeouts"] == 0 and link["crc_errors"] == 0

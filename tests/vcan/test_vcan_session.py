@@ -11,7 +11,7 @@ import can
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from can_procs import servo_process  # noqa: E402
+from servo_procs import servo_process  # noqa: E402
 
 from hil.config import load_config  # noqa: E402
 from hil.recorder import read_samples  # noqa: E402
@@ -45,7 +45,8 @@ def test_self_correcting_scenario_end_to_end_over_vcan(vcan_channel, tmp_path):
 
 
 def test_heartbeat_loss_over_vcan_stops_the_session_safely(vcan_channel, tmp_path):
-    with servo_process(DRIVE, "--set", f"drive.bus.channel={vcan_channel}") as (servo, _):
+    with servo_process(DRIVE, "--set", f"drive.bus.channel={vcan_channel}") as running:
+        servo = running.proc
         _, cfg = vcan_cfg(vcan_channel, duration=30.0)
         killed = {}
 

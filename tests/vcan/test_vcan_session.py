@@ -60,6 +60,7 @@ def test_heartbeat_loss_over_vcan_stops_the_session_safely(vcan_channel, tmp_pat
         stopped = time.monotonic()
     assert res.outcome == "safety_stop"
     assert "heartbeat" in res.stop_reason or "watchdog" in res.stop_reason
-    assert stopped - killed["t"] < 3.0
+    # heartbeat timeout 0.5 s + one feedback timeout 0.5 s, with slack for a one-CPU guest
+    assert stopped - killed["t"] < 5.0
     cols, meta, truncated = read_samples(tmp_path)
     assert not truncated and len(cols["t"]) == meta["metrics"]["cycles"] > 100

@@ -34,7 +34,6 @@ plant's period (or 0): another value is refused, as the plant's step is fixed.
 from __future__ import annotations
 
 import logging
-import signal
 import sys
 import threading
 import time
@@ -47,6 +46,7 @@ from canopen.sdo import SdoAbortedError
 from drivers import pdo_layout as L
 from drivers.cia402 import Mode, State
 from virtual_servo.drive_core import DriveCoreView, ErrorClass, VirtualDriveCore
+from virtual_servo.lifecycle import stop_on_signals
 
 log = logging.getLogger("virtual_servo.canopen")
 
@@ -529,30 +529,24 @@ def run_servo(cfg, *, bus: can.BusABC | None = None, stop_event: threading.Event
     own = bus is None
     if own:
         bus = open_bus(d.bus)
-    stop = stop_event if stop_event is not None else threading.Event()
-    old_handlers = {}
-    if stop_event is None and threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old_handlers[sig] = signal.signal(sig, lambda *_: stop.set())
     node = None
     try:
-        node = node_from_config(cfg, bus)
-        print(f"servo node {d.node_id} ready on {bus_description(d.bus)} "
-              f"(Ts {cfg.sample_time_s * 1e3:g} ms, rated {d.rated_force_N:g} N)",
-              file=out or sys.stdout, flush=True)
-        if ready_callback is not None:
-            ready_callback(node)
-        while not stop.wait(0.2):
-            exc = node._notifier.exception if node._notifier is not None else None
-            if exc is not None:
-                raise exc
+        with stop_on_signals(stop_event) as stop:
+            node = node_from_config(cfg, bus)
+            print(f"servo node {d.node_id} ready on {bus_description(d.bus)} "
+                  f"(Ts {cfg.sample_time_s * 1e3:g} ms, rated {d.rated_force_N:g} N)",
+                  file=out or sys.stdout, flush=True)
+            if ready_callback is not None:
+                ready_callback(node)
+            while not stop.wait(0.2):
+                exc = node._notifier.exception if node._notifier is not None else None
+                if exc is not None:
+                    raise exc
     finally:
         if node is not None:
             node.close()
         if own:
             bus.shutdown()
-        for sig, h in old_handlers.items():
-            signal.signal(sig, h)
     return 0
 
 

@@ -59,7 +59,6 @@ import fcntl
 import logging
 import os
 import select
-import signal
 import socket
 import struct
 import sys
@@ -74,6 +73,7 @@ from drivers import serial_protocol as P
 from drivers import pdo_layout as L
 from drivers.cia402 import Mode, State, supported_modes_bits
 from virtual_servo.drive_core import DriveCoreView, ErrorClass, VirtualDriveCore
+from virtual_servo.lifecycle import stop_on_signals
 
 log = logging.getLogger("virtual_servo.serial")
 
@@ -688,31 +688,24 @@ def run_serial_servo(cfg, *, ready_callback=None, stop_event: threading.Event | 
     main thread without one). Prints one ready line to ``out`` (default stdout: ``servo pty
     /dev/pts/N`` or ``servo listening on 127.0.0.1:PORT``) and calls ``ready_callback(servo)``.
     Returns 0."""
-    stop = stop_event if stop_event is not None else threading.Event()
-    old_handlers = {}
-    if stop_event is None and threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old_handlers[sig] = signal.signal(sig, lambda *_: stop.set())
     servo = None
     try:
-        servo = SerialServo.from_config(cfg)
-        servo.start()
-        stream = out or sys.stdout
-        print(servo.banner, file=stream, flush=True)
-        log.info("serial servo ready on %s (Ts %g ms, rated %g N)", servo.url,
-                 cfg.sample_time_s * 1e3, cfg.drive.rated_force_N)
-        if ready_callback is not None:
-            ready_callback(servo)
-        while not stop.wait(0.2):
-            if servo.exception is not None:
-                raise servo.exception
-            if servo._thread is not None and not servo._thread.is_alive():
-                break
+        with stop_on_signals(stop_event) as stop:
+            servo = SerialServo.from_config(cfg)
+            servo.start()
+            print(servo.banner, file=out or sys.stdout, flush=True)
+            log.info("serial servo ready on %s (Ts %g ms, rated %g N)", servo.url,
+                     cfg.sample_time_s * 1e3, cfg.drive.rated_force_N)
+            if ready_callback is not None:
+                ready_callback(servo)
+            while not stop.wait(0.2):
+                if servo.exception is not None:
+                    raise servo.exception
+                if servo._thread is not None and not servo._thread.is_alive():
+                    break
     finally:
         if servo is not None:
             servo.close()
-        for sig, h in old_handlers.items():
-            signal.signal(sig, h)
     return 0
 
 

@@ -28,6 +28,7 @@ from hil.config import (
     ContactConfig,
     EstimatorConfig,
     LinkConfig,
+    RealtimeConfig,
     RecordingConfig,
     RunConfig,
     _apply_override,
@@ -139,7 +140,8 @@ class BilateralConfig:
     duration_s: float = num(10.0, 0.0, 3600.0, lo_open=True, unit="s")
     sample_time_s: float = num(0.001, 1e-5, 0.1, unit="s")
     seed: int = num(0, 0, 2**31 - 1)
-    clock: Literal["lockstep"] = "lockstep"
+    #: lockstep: as fast as possible; realtime: one cycle per sample_time_s on the wall clock
+    clock: Literal["lockstep", "realtime"] = "lockstep"
     drives: DrivesConfig = field(default_factory=DrivesConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     bilateral: BilateralControllerConfig = field(default_factory=BilateralControllerConfig)
@@ -147,6 +149,8 @@ class BilateralConfig:
     link: LinkConfig = field(default_factory=LinkConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
+    #: wall-clock settings (``clock: realtime``), as a single-axis run's
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
     @property
     def cycles(self) -> int:
@@ -211,6 +215,7 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
     axes = [_axis_config(cfg, role, path.parent, _origin_for(data, f"drives.{role}"),
                          shared if role == "master" else {})
             for role in ("master", "slave")]
+    _check_pair(axes[0], axes[1], _origin_for(data, "drives.slave"))
     if cfg.bilateral.compensation == "smith_adaptive" and cfg.bilateral.delay_source == \
             "correlation" and cfg.estimator.window_s > cfg.duration_s:
         raise ConfigError("longer than the run", "estimator.window_s",
@@ -243,18 +248,42 @@ def _axis_config(cfg: BilateralConfig, role: str, base: Path, origin: Origin | N
     merged = _deep_merge(data, own)
     if role == "slave":
         env = SourceMap(origin=own.origin)
-        env["contact"] = {f: getattr(cfg.environment, f) for f in
-                          ("enabled", "position_m", "stiffness_N_per_m", "damping_Ns_per_m",
-                           "side")}
+        # a SourceMap, so that it merges over a contact the drive file holds (a servo's wall)
+        env["contact"] = SourceMap({f: getattr(cfg.environment, f) for f in
+                                    ("enabled", "position_m", "stiffness_N_per_m",
+                                     "damping_Ns_per_m", "side")}, origin=own.origin)
         plant = SourceMap(origin=own.origin)
         plant["plant"] = env
         merged = _deep_merge(merged, plant)
     axis: RunConfig = build(RunConfig, merged)
     validate(axis, lambda key: _origin_for(merged, key))
-    if axis.drive.kind != "direct":
+    if axis.drive.kind not in ("direct", "serial"):
         raise ConfigError(f"the {role} drive is {axis.drive.kind!r}: bilateral sessions run on "
-                          f"the direct backend for now", f"drives.{role}", origin)
+                          f"the direct and serial backends", f"drives.{role}", origin)
     return axis
+
+
+def _check_pair(master: RunConfig, slave: RunConfig, origin: Origin | None) -> None:
+    """Both drives of one kind, on two distinct links (a serial port, a CAN node); the error
+    names ``drives.slave``."""
+    dm, ds = master.drive, slave.drive
+    if dm.kind != ds.kind:
+        raise ConfigError(f"the master drive is {dm.kind!r}, the slave {ds.kind!r}: both drives "
+                          f"of a bilateral scenario must be of one kind", "drives.slave", origin)
+    if dm.kind == "serial" and _port_key(dm.port) == _port_key(ds.port):
+        raise ConfigError(f"the slave drive's port {ds.port!r} is the master's: each drive needs "
+                          f"its own port", "drives.slave", origin)
+    if dm.kind == "canopen" and dm.node_id == ds.node_id and \
+            (dm.bus.interface, dm.bus.channel) == (ds.bus.interface, ds.bus.channel):
+        raise ConfigError(f"the slave drive is node {ds.node_id} on {ds.bus.interface} "
+                          f"{ds.bus.channel!r}, as the master: each drive needs its own node",
+                          "drives.slave", origin)
+
+
+def _port_key(port: str) -> str:
+    """A serial port or URL compared case-insensitively for its scheme and host."""
+    p = port.strip().rstrip("/")
+    return p.lower() if "://" in p else os.path.normpath(p)
 
 
 # --------------------------------------------------------------------------------------------

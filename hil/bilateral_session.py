@@ -1,23 +1,48 @@
 """A bilateral session: two drives (master, slave) through the Drive API, the loop of
 :mod:`hil.bilateral`, the recording (samples.csv with the bilateral header, run.json) and the plot.
 
-Both drives are disabled and closed on every ending (completed, safety stop, error, signal).
+Lockstep or on the wall clock (``clock: realtime``: one cycle per ``sample_time_s``, paced by
+:class:`hil.clock.RealtimeClock` in the loop's per-cycle ``should_stop`` callback, after an
+arming phase for bus drives). Both drives are disabled and closed on every ending (completed,
+safety stop, a drive error, fault or watchdog on either axis, an error in the set-up of either,
+a signal); the reason names the drive that ended it (docs/bilateral.md).
 """
 from __future__ import annotations
 
+import gc
 import json
+import logging
 import math
 import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from drivers.protocol.drive import DriveError
 from estimator_cy import DelayShaper, LowPass, RobotSide
 from hil import bilateral as bl
+from hil.clock import RealtimeClock
 from hil.loop_params import estimator_cycles
-from hil.session import make_estimator, open_drive, package_versions
+from hil.session import (
+    HOST_STALL_FACTOR,
+    HOST_STALL_FRACTION,
+    IN_TIME_FRACTION,
+    LATENESS_CAPACITY,
+    OUTCOME_EXIT,
+    RAMP_CYCLES,
+    make_estimator,
+    open_drive,
+    package_versions,
+)
+
+log = logging.getLogger("hil.bilateral_session")
+
+#: the two axes, in the order they are opened, enabled and stopped
+ROLES = ("master", "slave")
 
 
 @dataclass
@@ -27,6 +52,8 @@ class BilateralRunResult:
     summary: dict
     rec: np.ndarray
     exit_code: int = 0
+    #: the drive whose failure ended the run ("master", "slave"), None otherwise
+    failed_drive: str | None = None
 
 
 def _robot(cfg) -> RobotSide:
@@ -82,55 +109,373 @@ def write_samples(path: Path, rec: np.ndarray) -> None:
         np.savetxt(fh, rec, fmt="%.9g", delimiter=",")
 
 
+# --------------------------------------------------------------------------------------------
+# Two drives: their failures named, the watchdog, the wall clock, the arming, the stop
+# --------------------------------------------------------------------------------------------
+
+
+class AxisStop(Exception):
+    """One drive failed (its DriveError or any other exception in sample/command/open/enable,
+    or its watchdog tripped): ``role`` names it, ``cause`` is the exception (None: watchdog)."""
+
+    def __init__(self, role: str, reason: str, cause: BaseException | None = None) -> None:
+        super().__init__(f"{role} drive: {reason}")
+        self.role = role
+        self.reason = reason
+        self.cause = cause
+
+    @property
+    def safety(self) -> bool:
+        """A drive problem (a DriveError, the watchdog): a safety stop, not an error."""
+        return self.cause is None or isinstance(self.cause, DriveError)
+
+
+def _failure(role: str, exc: BaseException) -> AxisStop:
+    if isinstance(exc, AxisStop):
+        return exc
+    if isinstance(exc, DriveError):
+        return AxisStop(role, f"{exc.reason}: {exc}", exc)
+    return AxisStop(role, f"{type(exc).__name__}: {exc}", exc)
+
+
+class _Pacer:
+    """The loop's ``should_stop``, called once at the start of every cycle: True once a signal
+    came; on the wall clock it first waits for the cycle's deadline (``clock.wait()``) and
+    notes whether this process itself stalled (a missed deadline, or woken later than half a
+    period), for the watchdog."""
+
+    def __init__(self, clock: Any, ts: float) -> None:
+        self.clock = clock
+        self.host_slack = HOST_STALL_FRACTION * ts
+        self.signal: int | None = None
+        self.stalled = False
+
+    def __call__(self) -> bool:
+        if self.signal is not None:
+            return True
+        clock = self.clock
+        if clock is not None:
+            missed = clock.wait()
+            self.stalled = missed > 0 or clock.last_lateness_s > self.host_slack
+        return False
+
+
+class _Watched:
+    """What the loop sees of one drive (``sample``/``command``): the drive's own calls, its
+    failures raised as :class:`AxisStop` naming it, and the single-axis session's watchdog on
+    stale feedback (``watchdog_cycles`` consecutive cycles without fresh feedback stop the
+    run; cycles right after a stall of this process count apart, and only a run of
+    ``HOST_STALL_FACTOR`` times as many stops it)."""
+
+    def __init__(self, drive: Any, role: str, watchdog_cycles: int, pacer: _Pacer) -> None:
+        self.drive = drive
+        self.role = role
+        self.watchdog = watchdog_cycles
+        self.pacer = pacer
+        self.stale = self.stale_host = 0
+        self.stale_total = self.stale_host_total = 0
+        self.last_force = 0.0  # last force commanded [N], for the ramp-down
+
+    def sample(self) -> Any:
+        try:
+            fb = self.drive.sample()
+        except Exception as exc:  # noqa: BLE001 (named by role; the session stops both drives)
+            raise _failure(self.role, exc) from exc
+        if fb.fresh:
+            self.stale = self.stale_host = 0
+            return fb
+        if self.pacer.stalled:
+            self.stale_host += 1
+            self.stale_host_total += 1
+        else:
+            self.stale += 1
+            self.stale_total += 1
+        if self.stale >= self.watchdog:
+            raise AxisStop(self.role, f"watchdog: no fresh feedback for {self.stale} cycles")
+        if self.stale + self.stale_host >= HOST_STALL_FACTOR * self.watchdog:
+            raise AxisStop(self.role, f"watchdog: no fresh feedback for "
+                                      f"{self.stale + self.stale_host} cycles ({self.stale_host} "
+                                      f"of them right after stalls of this process)")
+        return fb
+
+    def command(self, force_N: float) -> float:
+        try:
+            f = self.drive.command(force_N)
+        except Exception as exc:  # noqa: BLE001 (named by role; the session stops both drives)
+            raise _failure(self.role, exc) from exc
+        self.last_force = f
+        return f
+
+
+class _Interrupted(Exception):
+    """SIGINT or SIGTERM during the set-up (open, enable, arming)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _hold_force(axis_cfg: Any, mode: str):
+    """The arming force [N] of one axis as a function of its position [m]: zero, or the
+    identified idle disturbance (robot.rfob bias and ripple) cancelled, as the single-axis
+    session arms."""
+    r = axis_cfg.robot.rfob
+    if mode == "zero" or (r.bias_force_N == 0.0 and r.bias_ripple_N == 0.0):
+        return lambda x: 0.0
+    bias, ripple, period = r.bias_force_N, r.bias_ripple_N, r.bias_ripple_period_m
+    return lambda x: -(bias + ripple * math.sin(2.0 * math.pi * x / period))
+
+
+def _arm(loaded: bl.LoadedBilateral, drives: dict, check_signal) -> dict:
+    """Arming on the wall clock, both drives enabled and without control (zero force or the
+    bias cancelled, ``realtime.arming_force``): passed once both answered
+    ``realtime.arming_cycles`` consecutive cycles in time (fresh feedback from each, the two
+    exchanges together within 80 % of the period); ``passed`` False with ``reason`` when that
+    did not happen within ``realtime.arming_timeout_s``. Skipped for the direct backend."""
+    cfg = loaded.cfg
+    rt, ts = cfg.realtime, cfg.sample_time_s
+    needed = rt.arming_cycles
+    if needed == 0 or all(d.kind == "direct" for d in drives.values()):
+        return {"skipped": "arming_cycles = 0" if needed == 0 else "direct backend"}
+    budget = max(2 * needed, int(math.ceil(rt.arming_timeout_s / ts)))
+    limit = IN_TIME_FRACTION * ts
+    exchange = np.full(budget, np.nan)
+    hold = {"master": _hold_force(loaded.master, rt.arming_force),
+            "slave": _hold_force(loaded.slave, rt.arming_force)}
+    stale = dict.fromkeys(ROLES, 0)
+    clock = RealtimeClock(ts, rt.spin_margin_s, capacity=budget)
+    consecutive = best = late = host_missed = 0
+    i = 0
+    clock.start()
+    while i < budget and consecutive < needed:
+        check_signal()
+        host_missed += clock.wait()
+        t0 = time.perf_counter()
+        fresh = True
+        for role in ROLES:
+            d = drives[role]
+            try:
+                fb = d.sample()
+                d.command(hold[role](fb.position_m))
+            except Exception as exc:  # noqa: BLE001 (named by role; both drives stop)
+                raise _failure(role, exc) from exc
+            if not fb.fresh:
+                stale[role] += 1
+                fresh = False
+        dt = time.perf_counter() - t0
+        exchange[i] = dt
+        i += 1
+        if not fresh or dt > limit:
+            late += fresh
+            consecutive = 0
+        else:
+            consecutive += 1
+            best = max(best, consecutive)
+    ex = exchange[:i]
+    p99 = float(np.percentile(ex, 99)) if i else math.nan
+    figures: dict[str, Any] = {
+        "passed": consecutive >= needed, "cycles": i, "needed_consecutive": needed,
+        "best_consecutive": best, "late_cycles": late, "stale_cycles": stale,
+        "host_missed_cycles": host_missed,
+        "exchange_median_s": float(np.median(ex)) if i else None, "exchange_p99_s": p99,
+        "exchange_max_s": float(ex.max()) if i else None,
+        "fastest_period_s": math.ceil(p99 / IN_TIME_FRACTION * 1e4) / 1e4 if i else None}
+    if not figures["passed"]:
+        figures["reason"] = (
+            f"arming: both drives answered in time in at most {best} consecutive cycles of {i} "
+            f"(needed {needed}; without fresh feedback: master {stale['master']}, slave "
+            f"{stale['slave']}; {late} late): both exchanges median "
+            f"{figures['exchange_median_s'] * 1e3:.3g} ms, p99 {p99 * 1e3:.3g} ms; the fastest "
+            f"period these drives support is about {figures['fastest_period_s'] * 1e3:.3g} ms, "
+            f"sample_time_s is {ts * 1e3:.3g} ms")
+        log.error(figures["reason"])
+    return figures
+
+
+def _prepare_realtime(loaded: bl.LoadedBilateral, drives: dict) -> list[str]:
+    """Scheduling settings, each drive's feedback wait capped at 40 % of the period (the two
+    exchanges of a cycle within 80 %), the collector off; warnings for run.json."""
+    from hil.rtsched import apply_realtime_settings
+
+    rt, ts = loaded.cfg.realtime, loaded.cfg.sample_time_s
+    warnings = apply_realtime_settings(rt.priority, rt.cpu, rt.lock_memory)
+    limit = IN_TIME_FRACTION * ts / 2
+    for role in ROLES:
+        d = drives[role]
+        if d.feedback_timeout_s > limit:
+            warnings.append(f"drives.{role}: drive.feedback_timeout_s {d.feedback_timeout_s:g} s "
+                            f"capped at {limit:g} s (40 % of the cycle, two drives) in real time")
+            log.warning(warnings[-1])
+            d.feedback_timeout_s = limit
+    gc.collect()
+    gc.disable()
+    return warnings
+
+
+def _ramp_down(watched: dict, clock: Any) -> None:
+    """Interrupted with both drives still enabled: their last forces ramped to zero over
+    RAMP_CYCLES cycles (on the clock in real time), as the single-axis session does."""
+    if not all(w.drive.enabled for w in watched.values()) or \
+            all(w.last_force == 0.0 for w in watched.values()):
+        return
+    try:
+        for i in range(RAMP_CYCLES, 0, -1):
+            if clock is not None:
+                clock.wait()
+            for w in watched.values():
+                w.drive.sample()
+                w.drive.command(w.last_force * (i - 1) / RAMP_CYCLES)
+    except Exception as exc:  # noqa: BLE001 (the session is ending; both are disabled next)
+        log.warning("force ramp-down failed: %s", exc)
+
+
+def _stop_drives(drives: dict) -> None:
+    """Disable both drives, then close both; a failure of one never skips the other."""
+    for what in ("disable", "close"):
+        for role in ROLES:
+            try:
+                getattr(drives[role], what)()
+            except Exception as exc:  # noqa: BLE001 (the session is ending; the other goes on)
+                log.warning("%s drive: %s failed: %s", role, what, exc)
+
+
 def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None, *,
-                  drives: tuple | None = None, handle_signals: bool = False) -> BilateralRunResult:
-    """Run a bilateral scenario; with ``out_dir`` write samples.csv and run.json there."""
+                  drives: tuple | None = None, handle_signals: bool = False,
+                  clock: Any = None) -> BilateralRunResult:
+    """Run a bilateral scenario; with ``out_dir`` write samples.csv and run.json there.
+
+    ``drives`` overrides the (master, slave) drives the files name; ``clock`` a clock to pace
+    the cycles with instead of the configured one (tests). Whatever ends the run (completed,
+    a safety stop, a drive error or fault on either axis, its watchdog, a signal, an exception
+    in open/enable of either drive) both drives are disabled and closed and the rows recorded
+    so far are written; the reason names the drive that stopped it.
+    """
+    cfg = loaded.cfg
+    ts = cfg.sample_time_s
     loop, (dm, ds) = build_loop(loaded, drives)
-    stop = {"flag": False}
+    raw = {"master": dm, "slave": ds}
+    realtime = cfg.clock == "realtime"
+    if clock is None and realtime:
+        clock = RealtimeClock(ts, cfg.realtime.spin_margin_s,
+                              capacity=min(cfg.cycles, LATENESS_CAPACITY))
+    pacer = _Pacer(clock, ts)
+    watched = {role: _Watched(raw[role], role, axis.safety.watchdog_cycles, pacer)
+               for role, axis in (("master", loaded.master), ("slave", loaded.slave))}
+    loop.m.drive, loop.s.drive = watched["master"], watched["slave"]
+    phase = {"now": "configure"}
+
+    def _handler(signum, frame):
+        pacer.signal = signum
+        if phase["now"] in ("open", "enable", "arming"):
+            # abort the set-up where it is: no drive gets a force after a stop was asked for
+            raise _Interrupted(signum)
+
+    def _check_signal() -> None:
+        if pacer.signal is not None:
+            raise _Interrupted(pacer.signal)
+
     old = {}
-    if handle_signals:
-        def _handler(signum, frame):
-            stop["flag"] = True
+    if handle_signals and threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, _handler)
     wall0 = time.perf_counter()
     res = None
-    error = ""
+    outcome, reason, failed = "completed", "", None
+    arming: dict = {"skipped": "lockstep clock"}
+    rt_warnings: list[str] = []
     try:
-        for d in (dm, ds):
-            d.open()
-        for d in (dm, ds):
-            d.enable()
-        res = loop.run(lambda: stop["flag"])
-    except Exception as exc:  # noqa: BLE001  (a drive error ends the run; both drives stop)
-        error = f"{type(exc).__name__}: {exc}"
+        try:
+            for step in ("open", "enable"):
+                phase["now"] = step
+                for role in ROLES:
+                    try:
+                        getattr(raw[role], step)()
+                    except (_Interrupted, KeyboardInterrupt):
+                        raise
+                    except Exception as exc:  # noqa: BLE001 (named by role)
+                        raise _failure(role, exc) from exc
+            if realtime:
+                rt_warnings = _prepare_realtime(loaded, raw)
+                phase["now"] = "arming"
+                arming = _arm(loaded, raw, _check_signal)
+            if arming.get("passed", True):
+                phase["now"] = "cycle"
+                if clock is not None:
+                    clock.start()
+                wall0 = time.perf_counter()
+                res = loop.run(pacer)
+                outcome, reason = res.outcome, res.stop_reason
+                if outcome == "interrupted" and pacer.signal is not None:
+                    reason = f"signal {signal.Signals(pacer.signal).name}"
+            else:
+                outcome, reason = "safety_stop", arming["reason"]
+        except _Interrupted as exc:
+            outcome, reason = "interrupted", f"signal {exc}"
+        except KeyboardInterrupt:
+            outcome, reason = "interrupted", "signal SIGINT"
+        except AxisStop as exc:
+            failed = exc.role
+            running = phase["now"] in ("cycle", "arming")
+            outcome = "safety_stop" if running and exc.safety else "error"
+            reason = str(exc) if phase["now"] == "cycle" else f"{exc} (during {phase['now']})"
+        except Exception as exc:  # noqa: BLE001 (a bug: recorded in run.json, drives stopped)
+            log.exception("bilateral session error")
+            outcome, reason = "error", f"{type(exc).__name__}: {exc}"
+        finally:
+            phase["now"] = "closing"
+            wall = time.perf_counter() - wall0
+            if realtime:
+                gc.enable()
+                from hil.rtsched import restore
+
+                restore()
+            if outcome == "interrupted":
+                _ramp_down(watched, clock)
+            _stop_drives(raw)
+        if res is None:
+            res = bl.BilateralResult(outcome, reason, loop.rows, loop.rec[:loop.rows])
+        summary = _summary(loaded, loop, res.rec, outcome, reason, failed, wall, clock, arming,
+                           rt_warnings, watched)
+        if out_dir is not None:
+            out = Path(out_dir)
+            out.mkdir(parents=True, exist_ok=True)
+            write_samples(out / "samples.csv", res.rec)
+            (out / "run.json").write_text(json.dumps(summary, indent=2, default=_json_default,
+                                                     allow_nan=False) + "\n")
     finally:
-        for d in (dm, ds):
-            d.disable()
-        for d in (dm, ds):
-            d.close()
         for sig, h in old.items():
             signal.signal(sig, h)
-    wall = time.perf_counter() - wall0
-    if res is None:
-        res = bl.BilateralResult("error", error, loop.rows, loop.rec[:loop.rows])
-    m = bl.metrics(loaded, res.rec, loop.d1, loop.d2)
+    return BilateralRunResult(outcome, reason, summary, res.rec, OUTCOME_EXIT[outcome], failed)
+
+
+def _summary(loaded: bl.LoadedBilateral, loop: Any, rec: np.ndarray, outcome: str, reason: str,
+             failed: str | None, wall: float, clock: Any, arming: dict, rt_warnings: list,
+             watched: dict) -> dict:
+    """run.json of a bilateral run (docs/bilateral.md)."""
+    m = bl.metrics(loaded, rec, loop.d1, loop.d2)
     m["wall_s"] = wall
     m["speed_x_realtime"] = m["simulated_s"] / wall if wall > 0 else None
     m["first_valid_s"] = loop.first_valid_s if math.isfinite(loop.first_valid_s) else None
-    m["outcome"] = res.outcome
-    summary = {"name": loaded.name, "kind": "bilateral", "outcome": res.outcome,
-               "stop_reason": res.stop_reason, "metrics": m,
-               "config": asdict(loaded.cfg), "master": loaded.master.to_dict(),
-               "slave": loaded.slave.to_dict(), "versions": package_versions()}
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        write_samples(out / "samples.csv", res.rec)
-        (out / "run.json").write_text(json.dumps(summary, indent=2, default=_json_default,
-                                                 allow_nan=False) + "\n")
-    code = {"completed": 0, "safety_stop": 3, "interrupted": 130, "error": 1}[res.outcome]
-    return BilateralRunResult(res.outcome, res.stop_reason, summary, res.rec, code)
+    m["outcome"] = outcome
+    timing: dict[str, Any] = {"clock": loaded.cfg.clock,
+                              "missed_cycles": int(getattr(clock, "missed_cycles", 0)),
+                              "stale_cycles": {r: w.stale_total for r, w in watched.items()},
+                              "stale_cycles_after_host_stall":
+                                  {r: w.stale_host_total for r, w in watched.items()}}
+    if clock is not None and hasattr(clock, "summary"):
+        timing.update({k: v for k, v in clock.summary().items() if k != "missed_cycles"})
+    stats = {}
+    for role, w in watched.items():
+        try:
+            stats[role] = dict(w.drive.link_stats())
+        except Exception as exc:  # noqa: BLE001 (a counter read must not lose the recording)
+            stats[role] = {"error": str(exc)}
+    return {"name": loaded.name, "kind": "bilateral", "outcome": outcome, "stop_reason": reason,
+            "failed_drive": failed, "metrics": m, "timing": timing, "arming": arming,
+            "realtime_warnings": rt_warnings,
+            "drives": {r: w.drive.kind for r, w in watched.items()}, "drive_stats": stats,
+            "config": asdict(loaded.cfg), "master": loaded.master.to_dict(),
+            "slave": loaded.slave.to_dict(), "versions": package_versions()}
 
 
 def _json_default(o: object) -> object:

@@ -283,7 +283,9 @@ def test_a_drive_fault_stops_both_drives(tmp_path):
 
     ds._sample = failing
     res = run_bilateral(loaded, tmp_path, drives=(dm, ds))
-    assert res.outcome == "error" and "overcurrent" in res.stop_reason
+    # a drive failing while running stops the session safely, as a single-axis one
+    assert res.outcome == "safety_stop" and "overcurrent" in res.stop_reason
+    assert res.stop_reason.startswith("slave drive") and res.failed_drive == "slave"
     assert not dm.enabled and not ds.enabled and not dm.is_open and not ds.is_open
     assert len((tmp_path / "samples.csv").read_text().splitlines()) == 1 + 300
-    assert json.loads((tmp_path / "run.json").read_text())["outcome"] == "error"
+    assert json.loads((tmp_path / "run.json").read_text())["outcome"] == "safety_stop"

@@ -22,8 +22,9 @@ def _load_if_bilateral(args):
     if getattr(args, "drive", None):
         raise BadInput("--drive: a bilateral scenario names its two drive files in "
                        "drives: {master: FILE, slave: FILE}")
+    extra = ["clock=realtime"] if getattr(args, "realtime", False) else []
     try:
-        return load_bilateral(path, list(args.overrides))
+        return load_bilateral(path, list(args.overrides) + extra)
     except ConfigError as exc:
         raise BadInput(str(exc)) from None
 
@@ -35,7 +36,8 @@ def maybe_check(args) -> int | None:
     c = loaded.cfg
     print(f"ok: {c.name}: bilateral {c.bilateral.architecture}, compensation "
           f"{c.bilateral.compensation}, {loaded.master.drive.kind}/{loaded.slave.drive.kind} "
-          f"drives, {c.duration_s:g} s at {c.sample_time_s * 1e3:g} ms ({c.cycles} cycles)")
+          f"drives, {c.duration_s:g} s at {c.sample_time_s * 1e3:g} ms ({c.cycles} cycles, "
+          f"{c.clock})")
     return 0
 
 
@@ -47,13 +49,14 @@ def maybe_run(args) -> int | None:
     from hil.bilateral_session import plot_bilateral, run_bilateral
     from hil.cli.run import default_out, prepare_out
 
-    if getattr(args, "realtime", False):
-        raise BadInput("--realtime: bilateral sessions run in lockstep for now")
     if getattr(args, "can_log", None):
         raise BadInput("--can-log needs a canopen drive")
     out = Path(args.out) if args.out else default_out(loaded.name)
     prepare_out(out, args.force)
-    res = run_bilateral(loaded, out, handle_signals=True)
+    try:
+        res = run_bilateral(loaded, out, handle_signals=True)
+    except (ValueError, OSError) as exc:  # a drive that cannot be built (its port, ...)
+        raise BadInput(str(exc)) from None
     m = res.summary["metrics"]
     print(f"{loaded.name}: {res.outcome}" + (f" ({res.stop_reason})" if res.stop_reason else ""))
 
@@ -69,6 +72,11 @@ def maybe_run(args) -> int | None:
     print(f"  position error rms {mm('position_error_rms_m')} max {mm('position_error_max_m')}; "
           f"force error rms {fmt('force_error_rms_N', ' N')} ({fmt('force_error_rel_peak')} of "
           f"peak); penetration {mm('max_penetration_m')}; transparency {fmt('transparency')}")
+    t = res.summary["timing"]
+    if loaded.cfg.clock == "realtime" and "lateness_p99_s" in t:
+        print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "
+              f"{t['lateness_p99_s'] * 1e6:.0f} us, max {t['lateness_max_s'] * 1e6:.0f} us, "
+              f"missed cycles {t['missed_cycles']}")
     print(f"  recording: {out / 'samples.csv'}")
     print(f"  summary:   {out / 'run.json'}")
     if loaded.cfg.recording.plots and not args.no_plots and res.rec.size:

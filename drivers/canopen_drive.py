@@ -17,6 +17,7 @@ import can
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from drivers.canopen_network import SharedCanopenBus
 from drivers.cia402_drive import Cia402Drive
 from drivers.protocol import cia301 as L
 from drivers.protocol.can_bus import (
@@ -104,7 +105,10 @@ class CanopenDrive(Cia402Drive):
     (the sizes of ``sdo_writes`` without one; empty: none); sdo_writes: ``drive.sdo`` entries
     (index, subindex, value, size), written in order at set-up; sync_counter: SYNC carries the
     CiA 301 counter; can_log: a path, every frame sent and received is written with
-    python-can's writer for its suffix (.asc .blf .log .csv ...). Times in seconds, forces in N.
+    python-can's writer for its suffix (.asc .blf .log .csv ...); network: a
+    :class:`drivers.canopen_network.SharedCanopenBus` this node shares with other drives (one
+    bus, one canopen Network, one SYNC per cycle; ``bus_cfg``/``bus`` are then the shared
+    object's). Times in seconds, forces in N.
     """
 
     kind = "canopen"
@@ -116,7 +120,8 @@ class CanopenDrive(Cia402Drive):
                  feedback_timeout_s: float = 0.05, sync_counter: bool = False,
                  pdo: str = "keep", restore_pdo: bool = False,
                  bus: can.BusABC | None = None,
-                 can_log: str | Path | None = None) -> None:
+                 can_log: str | Path | None = None,
+                 network: SharedCanopenBus | None = None) -> None:
         super().__init__(sample_time_s=sample_time_s, force_limit_N=force_limit_N,
                          rated_force_N=rated_force_N, counts_per_m=counts_per_m,
                          heartbeat_period_s=heartbeat_period_s,
@@ -145,11 +150,17 @@ class CanopenDrive(Cia402Drive):
         self._pending_rpdo: can.Message | None = None  # held for the next SYNC (batching)
         self._batch = False
         self._rx_errors: _BusErrorListener | None = None
+        #: the bus shared with other drives (None: this drive's own bus)
+        self._shared = network
+        self._in_cyclic = False  # shared bus: this drive's last phase was the cyclic one
         self._reset_cyclic_state()
+        if network is not None:
+            network.attach(self)
 
     @classmethod
     def from_config(cls, cfg, *, bus: can.BusABC | None = None,
-                    can_log: str | Path | None = None, **_: object) -> CanopenDrive:
+                    can_log: str | Path | None = None,
+                    network: SharedCanopenBus | None = None, **_: object) -> CanopenDrive:
         d = cfg.drive
         return cls(sample_time_s=cfg.sample_time_s, force_limit_N=cfg.safety.force_limit_N,
                    bus_cfg=d.bus, node_id=d.node_id, rated_force_N=d.rated_force_N,
@@ -158,7 +169,7 @@ class CanopenDrive(Cia402Drive):
                    heartbeat_timeout_s=d.heartbeat_timeout_s, sdo_timeout_s=d.sdo_timeout_s,
                    feedback_timeout_s=d.feedback_timeout_s, sync_counter=d.sync_counter,
                    pdo=getattr(d, "pdo", "keep"), restore_pdo=getattr(d, "restore_pdo", False),
-                   bus=bus, can_log=can_log)
+                   bus=bus, can_log=can_log, network=network)
 
     @property
     def where(self) -> str:
@@ -170,6 +181,13 @@ class CanopenDrive(Cia402Drive):
     @property
     def _link_up(self) -> bool:
         return self._network is not None
+
+    @property
+    def _cyclic_phase(self) -> bool:
+        """The cyclic phase: the bus is read by the exchange, not by the SDO notifier."""
+        if self._shared is not None:
+            return self._in_cyclic
+        return self._notifier is None
 
     def _reset_cyclic_state(self) -> None:
         self._raw: dict[tuple[int, int], int] = {}
@@ -230,6 +248,10 @@ class CanopenDrive(Cia402Drive):
 
     # -- phases ---------------------------------------------------------------------------------
     def _ensure_sdo(self) -> None:
+        if self._shared is not None:
+            self._in_cyclic = False
+            self._rx_errors = self._shared.ensure_sdo(lambda: _BusErrorListener(0.02))
+            return
         if self._notifier is None:
             listeners = list(self._network.listeners)
             if self._logger is not None:
@@ -240,6 +262,11 @@ class CanopenDrive(Cia402Drive):
             self._network.notifier = self._notifier
 
     def _ensure_cyclic(self) -> None:
+        if self._shared is not None:
+            self._shared.ensure_cyclic()
+            self._in_cyclic = True
+            self._rx_errors = None
+            return
         if self._notifier is not None:
             self._notifier.stop(1.0)
             self._notifier = None
@@ -255,7 +282,7 @@ class CanopenDrive(Cia402Drive):
 
     def _leave_cyclic(self) -> None:
         self._pending_rpdo = None
-        if self._notifier is None:  # cyclic phase: zero torque and disable voltage at once
+        if self._cyclic_phase:  # zero torque and disable voltage at once
             try:
                 self._send_rpdo(Cw.DISABLE_VOLTAGE, 0, now=True)
             except DriveBusError as exc:
@@ -303,6 +330,9 @@ class CanopenDrive(Cia402Drive):
     # -- set-up ---------------------------------------------------------------------------------
     def _open(self) -> None:
         self._dead = False
+        if self._shared is not None:
+            self._open_shared()
+            return
         self._bus = self._given_bus if self._given_bus is not None else open_bus(self.bus_cfg)
         self._batch = batches_writes(self._bus)
         self._pending_rpdo = None
@@ -318,6 +348,28 @@ class CanopenDrive(Cia402Drive):
             self._configure()
         except BaseException:
             self._close()  # a mapping already written is put back (drive.restore_pdo)
+            raise
+
+    def _open_shared(self) -> None:
+        """``_open`` on a :class:`SharedCanopenBus`: its bus and Network, this node added."""
+        shared = self._shared
+        assert shared is not None
+        self._pending_rpdo = None
+        self._in_cyclic = False
+        try:
+            if self.can_log:
+                self._logger = can.Logger(self.can_log)
+            self._bus, self._network = shared.acquire(
+                self, lambda bus: _Network(bus, shared.log_frame, shared.bus_error))
+            self._batch = batches_writes(self._bus)
+            od = self.eds or canopen.ObjectDictionary()
+            self._node = canopen.RemoteNode(self.node_id, od)
+            self._network.add_node(self._node)
+            self._node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
+            self._ensure_sdo()
+            self._configure()
+        except BaseException:
+            self._close()
             raise
 
     def _identify(self) -> None:
@@ -459,7 +511,7 @@ class CanopenDrive(Cia402Drive):
         vals[self._i_cw] = cw
         vals[self._i_tq] = pm
         data = self._rpdo_struct.pack(*vals)
-        if self._batch and not now and self._notifier is None:
+        if self._batch and not now and self._cyclic_phase:
             self._pending_rpdo = can.Message(arbitration_id=self._rpdo_cob, data=data,
                                              is_extended_id=False, is_rx=False)
             return
@@ -470,6 +522,9 @@ class CanopenDrive(Cia402Drive):
         self._send_rpdo(Cw.ENABLE_OPERATION, pm)
 
     def _exchange(self):
+        if self._shared is not None:  # one SYNC for every node on the bus
+            self._ensure_cyclic()
+            return self._shared.exchange(self)
         self._ensure_cyclic()
         try:
             return self._cycle()
@@ -514,6 +569,12 @@ class CanopenDrive(Cia402Drive):
             for o, v in zip(dec.objects, dec.struct.unpack_from(msg.data)):
                 raw[o] = v
             got |= dec.bit
+        return self._finish_cycle(got, backlog)
+
+    def _finish_cycle(self, got: int, backlog: bool):
+        """The counters and the ``_exchange`` tuple of one cycle whose TPDOs ``got`` (bits of
+        the decoders) came in; ``backlog``: late TPDOs were drained before the SYNC."""
+        raw = self._raw
         self.stats["cycles"] += 1
         if got != self._all_bits:
             closed = self._closed_error("waiting for the TPDOs")
@@ -553,6 +614,9 @@ class CanopenDrive(Cia402Drive):
 
     def _skip(self, cycles: int) -> None:
         # With the SYNC counter the drive sees the gap and advances its plant over it.
+        if self._shared is not None:
+            self._shared.skip(cycles)
+            return
         self._sync_count = (self._sync_count + cycles - 1) % 240 + 1 if self._sync_count else 0
 
     def _close(self) -> None:
@@ -563,6 +627,9 @@ class CanopenDrive(Cia402Drive):
 
     def _release(self) -> None:
         self._pending_rpdo = None
+        if self._shared is not None:
+            self._release_shared()
+            return
         if self._notifier is not None:
             try:
                 self._notifier.stop(1.0)
@@ -581,6 +648,21 @@ class CanopenDrive(Cia402Drive):
                 self._bus.shutdown()
             except Exception as exc:  # noqa: BLE001 - a dead bus; the session is ending
                 log.warning("%s: bus shutdown failed: %s", self.where, exc)
+        self._bus = None
+        if self._logger is not None:
+            with self._log_lock:
+                self._logger.stop()
+            self._logger = None
+
+    def _release_shared(self) -> None:
+        shared = self._shared
+        assert shared is not None
+        self._rx_errors = None
+        self._in_cyclic = False
+        if self._network is not None:
+            shared.release(self)
+        self._network = None
+        self._node = None
         self._bus = None
         if self._logger is not None:
             with self._log_lock:

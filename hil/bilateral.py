@@ -216,6 +216,7 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
                          shared if role == "master" else {})
             for role in ("master", "slave")]
     _check_pair(axes[0], axes[1], _origin_for(data, "drives.slave"))
+    _check_can_bus(axes[0], axes[1], _origin_for(data, "drives.slave"))
     if cfg.bilateral.compensation == "smith_adaptive" and cfg.bilateral.delay_source == \
             "correlation" and cfg.estimator.window_s > cfg.duration_s:
         raise ConfigError("longer than the run", "estimator.window_s",
@@ -257,9 +258,9 @@ def _axis_config(cfg: BilateralConfig, role: str, base: Path, origin: Origin | N
         merged = _deep_merge(merged, plant)
     axis: RunConfig = build(RunConfig, merged)
     validate(axis, lambda key: _origin_for(merged, key))
-    if axis.drive.kind not in ("direct", "serial"):
+    if axis.drive.kind not in ("direct", "serial", "canopen"):
         raise ConfigError(f"the {role} drive is {axis.drive.kind!r}: bilateral sessions run on "
-                          f"the direct and serial backends", f"drives.{role}", origin)
+                          f"the direct, serial and canopen backends", f"drives.{role}", origin)
     return axis
 
 
@@ -278,6 +279,28 @@ def _check_pair(master: RunConfig, slave: RunConfig, origin: Origin | None) -> N
         raise ConfigError(f"the slave drive is node {ds.node_id} on {ds.bus.interface} "
                           f"{ds.bus.channel!r}, as the master: each drive needs its own node",
                           "drives.slave", origin)
+
+
+def _can_bus_key(bus) -> tuple:
+    """What makes two ``drive.bus`` sections one physical bus: interface and channel (and the
+    server's host and port for socketcand)."""
+    opts = dict(bus.options)
+    extra = (str(opts.get("host", "")), str(opts.get("port", ""))) \
+        if bus.interface == "socketcand" else ()
+    return (bus.interface, str(bus.channel), *extra)
+
+
+def _check_can_bus(master: RunConfig, slave: RunConfig, origin: Origin | None) -> None:
+    """Two CANopen drives on one bus share it (one bus object, one SYNC per cycle), so their
+    ``drive.bus`` sections must be equal, not merely name the same interface and channel (two
+    bus objects on one bus would each send a SYNC); the error names ``drives.slave``."""
+    dm, ds = master.drive, slave.drive
+    if dm.kind == ds.kind == "canopen" and _can_bus_key(dm.bus) == _can_bus_key(ds.bus) \
+            and dm.bus != ds.bus:
+        raise ConfigError(f"the slave drive's drive.bus is the master's bus ({ds.bus.interface} "
+                          f"{ds.bus.channel!r}) with other settings ({ds.bus} against "
+                          f"{dm.bus}): two nodes on one bus share one drive.bus section; make "
+                          f"them equal", "drives.slave", origin)
 
 
 def _port_key(port: str) -> str:

@@ -82,11 +82,25 @@ def _estimator(loaded: bl.LoadedBilateral):
     return est
 
 
+def open_axes(loaded: bl.LoadedBilateral) -> tuple:
+    """The (master, slave) drives the two files name, not yet open. Two CANopen drives whose
+    ``drive.bus`` sections are equal share one bus (:class:`drivers.canopen_network.
+    SharedCanopenBus`: one python-can bus, one canopen Network, one SYNC per cycle)."""
+    bm, bs = loaded.master.drive, loaded.slave.drive
+    if bm.kind == bs.kind == "canopen" and bm.bus == bs.bus:
+        from drivers.canopen_network import SharedCanopenBus
+
+        shared = SharedCanopenBus(bm.bus)
+        return (open_drive(loaded.master, network=shared),
+                open_drive(loaded.slave, network=shared))
+    return open_drive(loaded.master), open_drive(loaded.slave)
+
+
 def build_loop(loaded: bl.LoadedBilateral, drives: tuple | None = None) -> tuple:
     """(loop, (master drive, slave drive)); ``drives`` overrides the ones the files name."""
     cfg = loaded.cfg
     ts = cfg.sample_time_s
-    dm, ds = drives if drives is not None else (open_drive(loaded.master), open_drive(loaded.slave))
+    dm, ds = drives if drives is not None else open_axes(loaded)
     axes = []
     for axis_cfg, drive in ((loaded.master, dm), (loaded.slave, ds)):
         s = axis_cfg.safety

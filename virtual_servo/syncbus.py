@@ -52,20 +52,29 @@ class SyncBus(can.BusABC):
             self._queue.append(msg)
             self._cond.notify()
 
+    def _copy(self, msg: can.Message, now: float, is_rx: bool) -> can.Message:
+        return can.Message(timestamp=now, arbitration_id=msg.arbitration_id,
+                           is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                           is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=msg.data,
+                           is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
+                           channel=self.channel, is_rx=is_rx)
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Hand ``msg`` to every other bus object on the channel (one received copy for all of
+        them, as one frame on a wire), and to this one with ``receive_own_messages``."""
         if not self._open:
             raise can.CanOperationError("hilsync bus is shut down")
         now = time.time()
         with _channels_lock:
             peers = list(_channels.get(self.channel, ()))
+        copy = None
         for peer in peers:
-            if peer is self and not self.receive_own_messages:
+            if peer is self:
+                if self.receive_own_messages:
+                    peer._deliver(self._copy(msg, now, False))
                 continue
-            copy = can.Message(timestamp=now, arbitration_id=msg.arbitration_id,
-                               is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                               is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=msg.data,
-                               is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
-                               channel=self.channel, is_rx=peer is not self)
+            if copy is None:
+                copy = self._copy(msg, now, True)
             peer._deliver(copy)
 
     def _recv_internal(self, timeout: float | None):

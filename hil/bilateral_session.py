@@ -193,7 +193,7 @@ class _Watched:
     def sample(self) -> Any:
         try:
             fb = self.drive.sample()
-        except Exception as exc:  # noqa: BLE001 (named by role; the session stops both drives)
+        except Exception as exc:  # named by role; the session stops both drives
             raise _failure(self.role, exc) from exc
         if fb.fresh:
             self.stale = self.stale_host = 0
@@ -215,7 +215,7 @@ class _Watched:
     def command(self, force_N: float) -> float:
         try:
             f = self.drive.command(force_N)
-        except Exception as exc:  # noqa: BLE001 (named by role; the session stops both drives)
+        except Exception as exc:  # named by role; the session stops both drives
             raise _failure(self.role, exc) from exc
         self.last_force = f
         return f
@@ -271,7 +271,7 @@ def _arm(loaded: bl.LoadedBilateral, drives: dict, check_signal) -> dict:
             try:
                 fb = d.sample()
                 d.command(hold[role](fb.position_m))
-            except Exception as exc:  # noqa: BLE001 (named by role; both drives stop)
+            except Exception as exc:  # named by role; both drives stop
                 raise _failure(role, exc) from exc
             if not fb.fresh:
                 stale[role] += 1
@@ -406,7 +406,7 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
                         getattr(raw[role], step)()
                     except (_Interrupted, KeyboardInterrupt):
                         raise
-                    except Exception as exc:  # noqa: BLE001 (named by role)
+                    except Exception as exc:  # named by role
                         raise _failure(role, exc) from exc
             if realtime:
                 rt_warnings = _prepare_realtime(loaded, raw)
@@ -432,7 +432,7 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
             running = phase["now"] in ("cycle", "arming")
             outcome = "safety_stop" if running and exc.safety else "error"
             reason = str(exc) if phase["now"] == "cycle" else f"{exc} (during {phase['now']})"
-        except Exception as exc:  # noqa: BLE001 (a bug: recorded in run.json, drives stopped)
+        except Exception as exc:  # a bug: recorded in run.json, drives stopped (logged)
             log.exception("bilateral session error")
             outcome, reason = "error", f"{type(exc).__name__}: {exc}"
         finally:

@@ -543,6 +543,13 @@ def test_the_same_port_twice_exits_2_naming_the_slave(capsys, tmp_path, verb):
     assert not (tmp_path / "o" / "run.json").exists()
 
 
+def test_the_same_can_node_twice_exits_2_naming_the_slave(capsys):
+    master = DRIVES / "virtual-servo-inprocess-master.yaml"  # CANopen node 5
+    code, _, err = cli(capsys, "check", scenario_dir() / "bilateral1-no-delay.yaml", "--set",
+                       f"drives.master={master}", "--set", f"drives.slave={master}")
+    assert code == 2 and "drives.slave" in err and "own node" in err
+
+
 def test_mixed_drive_kinds_exit_2_naming_the_slave(capsys, tmp_path):
     p = scen(tmp_path, "drives: {master: TCPM, slave: DIRECT}\noperator: {kind: none}\n")
     code, _, err = cli(capsys, "check", p)

@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import canopen
@@ -511,27 +511,64 @@ def run_servo(bus: can.BusABC, node_id: int, plant, sample_time_s: float, rated_
     stdout) and calls ``ready_callback(node)``. Returns 0 when stopped, 3 when the bus went away
     (a failed send, a receive error, the hub closed the connection: one line on stderr).
     """
-    where = where or bus.channel_info
-    node = None
+    spec = ServoSpec(bus, node_id, plant, sample_time_s, rated_force_N, counts_per_m,
+                     heartbeat_period_s, where)
+    return run_servos([spec], stop_event=stop_event, out=out,
+                      ready_callback=None if ready_callback is None
+                      else lambda nodes: ready_callback(nodes[0]))
+
+
+class ServoSpec(NamedTuple):
+    """One node of :func:`run_servos`: its bus (the caller owns it), the
+    :class:`VirtualServoNode` arguments, and ``where`` for the ready line."""
+
+    bus: can.BusABC
+    node_id: int
+    plant: Any
+    sample_time_s: float
+    rated_force_N: float
+    counts_per_m: float
+    heartbeat_period_s: float = 0.1
+    where: str = ""
+
+
+def run_servos(specs: list[ServoSpec], *, stop_event: threading.Event | None = None,
+               ready_callback=None, out=None) -> int:
+    """Run one :class:`VirtualServoNode` per spec (several nodes of one process, e.g. the two
+    axes of a bilateral set-up on one bus) until ``stop_event`` is set (or SIGINT/SIGTERM from
+    the main thread without one).
+
+    Every node is up before the first ready line (one per node, ``servo node N ready on
+    WHERE ...``); then ``ready_callback(nodes)``. Returns 0 when stopped, 3 when any node's bus
+    went away (one line on stderr; all nodes are closed).
+    """
+    ids = [s.node_id for s in specs]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"node ids {ids}: each node of one servo process needs its own id")
+    nodes: list[VirtualServoNode] = []
     try:
         with stop_on_signals(stop_event) as stop:
-            node = VirtualServoNode(bus, node_id, plant, sample_time_s, rated_force_N,
-                                    counts_per_m, heartbeat_period_s=heartbeat_period_s)
-            print(f"servo node {node_id} ready on {where} "
-                  f"(Ts {sample_time_s * 1e3:g} ms, rated {rated_force_N:g} N)",
-                  file=out or sys.stdout, flush=True)
+            for s in specs:
+                nodes.append(VirtualServoNode(s.bus, s.node_id, s.plant, s.sample_time_s,
+                                              s.rated_force_N, s.counts_per_m,
+                                              heartbeat_period_s=s.heartbeat_period_s))
+            for s in specs:
+                print(f"servo node {s.node_id} ready on {s.where or s.bus.channel_info} "
+                      f"(Ts {s.sample_time_s * 1e3:g} ms, rated {s.rated_force_N:g} N)",
+                      file=out or sys.stdout, flush=True)
             if ready_callback is not None:
-                ready_callback(node)
+                ready_callback(nodes)
             while not stop.wait(0.2):
-                why = node.bus_lost()
-                if why is not None:
-                    print(f"servo node {node_id}: bus {where} lost ({why}); stopping",
-                          file=sys.stderr, flush=True)
-                    return 3
+                for s, node in zip(specs, nodes):
+                    why = node.bus_lost()
+                    if why is not None:
+                        print(f"servo node {s.node_id}: bus {s.where or s.bus.channel_info} "
+                              f"lost ({why}); stopping", file=sys.stderr, flush=True)
+                        return 3
     finally:
-        if node is not None:
+        for node in nodes:
             node.close()
     return 0
 
 
-__all__ = ["EDS_PATH", "VirtualServoNode", "run_servo"]
+__all__ = ["EDS_PATH", "ServoSpec", "VirtualServoNode", "run_servo", "run_servos"]

@@ -23,6 +23,7 @@ class InProcessCanServo:
         self.plant = plant
         self._node_args = (node_id, plant, sample_time_s, rated_force_N, counts_per_m)
         self._heartbeat_period_s = heartbeat_period_s
+        #: the node while started; after :meth:`close` the closed node (its last state)
         self.node: VirtualServoNode | None = None
         self.bus: Any = None  # the python-can bus while started
 
@@ -41,11 +42,11 @@ class InProcessCanServo:
         return {"x": p.x, "v": p.v, "f_ext": p.contact_force}
 
     def close(self) -> None:
+        """Close the node (kept in :attr:`node`, closed, for its final state) and its bus."""
         try:
             if self.node is not None:
                 self.node.close()
         finally:
-            self.node = None
             if self.bus is not None:
                 self.bus.shutdown()
                 self.bus = None

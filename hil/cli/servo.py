@@ -1,4 +1,7 @@
-"""``hil servo DRIVE.yaml``: run the virtual servo as its own process on the configured bus.
+"""``hil servo DRIVE.yaml [DRIVE2.yaml ...]``: run the virtual servo as its own process on the
+configured bus; several CANopen drive files with equal ``drive.bus`` sections run one node each on
+that bus, from this one process (a bilateral set-up's master and slave: ``hil servo
+configs/drives/virtual-servo-hub-master.yaml configs/drives/virtual-servo-hub-slave.yaml --hub``).
 
 Exit codes: 0 stopped by SIGINT/SIGTERM, 2 bad input (config, hub port in use, a serial port
 spec the servo refuses, such as a non-loopback host), 3 the bus went away (the hub it was on
@@ -15,12 +18,13 @@ def register(sub) -> None:
         description="Run the virtual servo on the bus or port of a drive file (drive.kind "
                     "canopen: a CiA 402 node on drive.bus; serial: an endpoint on drive.port) "
                     "until SIGINT/SIGTERM. Exit 0 when stopped, 2 bad input, 3 bus lost.")
-    p.add_argument("config", metavar="DRIVE.yaml",
+    p.add_argument("config", metavar="DRIVE.yaml", nargs="+",
                    help="drive file (configs/drives/*.yaml) naming the bus or port and the "
-                        "plant the servo emulates")
+                        "plant the servo emulates; several canopen files with equal drive.bus "
+                        "sections and distinct drive.node_id: one node each on that bus")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a key of the drive file, e.g. --set drive.node_id=6 "
-                        "(repeatable)")
+                   help="override a key of the drive file (of every one given), e.g. --set "
+                        "drive.node_id=6 (repeatable)")
     p.add_argument("--hub", action="store_true",
                    help="also run the loopback CAN hub (socketcand protocol) in this process; "
                         "the servo is attached to it directly")
@@ -29,8 +33,33 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _load_all(args) -> list:
+    """The RunConfig of every drive file; several must be canopen nodes of one bus."""
+    import argparse
+
+    files = list(args.config)
+    cfgs = [load(argparse.Namespace(**dict(vars(args), config=f))) for f in files]
+    if len(cfgs) == 1:
+        return cfgs
+    seen: dict[int, str] = {}
+    for f, cfg in zip(files, cfgs):
+        d = cfg.drive
+        if d.kind != "canopen":
+            raise BadInput(f"{f}: drive.kind {d.kind!r}: several drive files run as CANopen "
+                           "nodes of one bus only (drive.kind canopen)")
+        if d.bus != cfgs[0].drive.bus:
+            raise BadInput(f"{f}: drive.bus differs from {files[0]}'s: the nodes of one servo "
+                           "process share one bus (equal drive.bus sections)")
+        if d.node_id in seen:
+            raise BadInput(f"{f}: drive.node_id {d.node_id} is {seen[d.node_id]}'s too: each "
+                           "node on the bus needs its own")
+        seen[d.node_id] = f
+    return cfgs
+
+
 def run(args) -> int:
-    cfg = load(args)
+    cfgs = _load_all(args)
+    cfg = cfgs[0]
     kind = cfg.drive.kind
     rt = cfg.realtime
     if rt.priority or rt.cpu >= 0 or rt.lock_memory:
@@ -39,7 +68,7 @@ def run(args) -> int:
         for warning in apply_realtime_settings(rt.priority, rt.cpu, rt.lock_memory):
             print(f"warning: {warning}", flush=True)
     if kind == "canopen":
-        return _run_canopen(args, cfg)
+        return _run_canopen(args, cfgs)
     if kind == "serial":
         return _run_serial(cfg)
     raise BadInput(f"drive.kind {kind!r}: the virtual servo runs as a canopen node or serial endpoint")
@@ -51,37 +80,43 @@ def _plant(cfg):
     return plant_from_config(cfg.plant, cfg.sample_time_s, cfg.seed)
 
 
-def _serve_node(cfg, bus=None) -> int:
-    """The node of ``cfg.drive`` on ``bus``, or on a bus opened from ``drive.bus``."""
+def _serve_nodes(cfgs, buses=None) -> int:
+    """The node of each ``cfg.drive`` on its bus of ``buses``, or on a bus object opened from
+    its ``drive.bus`` (one per node: each reads every frame of the bus)."""
     from drivers.protocol.can_bus import bus_description, open_bus
     from drivers.protocol.drive import DriveError
-    from virtual_servo.canopen_node import run_servo
+    from virtual_servo.canopen_node import ServoSpec, run_servos
 
-    d = cfg.drive
-    own = bus is None
-    if own:
-        try:
-            bus = open_bus(d.bus)
-        except DriveError as exc:  # the bus cannot be opened (no hub there, no interface)
-            eprint(f"hil servo: {exc}")
-            return EXIT_INTERNAL
+    own = buses is None
+    opened: list = []
     try:
-        return run_servo(bus, d.node_id, _plant(cfg), cfg.sample_time_s, d.rated_force_N,
-                         d.counts_per_m, heartbeat_period_s=d.heartbeat_period_s,
-                         where=bus_description(d.bus))
-    finally:
         if own:
+            for cfg in cfgs:
+                try:
+                    opened.append(open_bus(cfg.drive.bus))
+                except DriveError as exc:  # the bus cannot be opened (no hub, no interface)
+                    eprint(f"hil servo: {exc}")
+                    return EXIT_INTERNAL
+            buses = opened
+        specs = [ServoSpec(bus, c.drive.node_id, _plant(c), c.sample_time_s,
+                           c.drive.rated_force_N, c.drive.counts_per_m,
+                           c.drive.heartbeat_period_s, bus_description(c.drive.bus))
+                 for c, bus in zip(cfgs, buses)]
+        return run_servos(specs)
+    finally:
+        for bus in opened:
             try:
                 bus.shutdown()
             except Exception as exc:  # noqa: BLE001 - a dead bus
                 eprint(f"hil servo: bus shutdown failed: {exc}")
 
 
-def _run_canopen(args, cfg) -> int:
+def _run_canopen(args, cfgs) -> int:
     import dataclasses
 
+    cfg = cfgs[0]
     if not args.hub:
-        return _serve_node(cfg)
+        return _serve_nodes(cfgs)
     from virtual_servo.hub import CanHub, HubAddressError
 
     opts = cfg.drive.bus.options
@@ -95,13 +130,16 @@ def _run_canopen(args, cfg) -> int:
         print(f"hub listening on {host}:{hport}", flush=True)
         if cfg.drive.bus.interface == "socketcand":
             bus_cfg = dataclasses.replace(cfg.drive.bus, options=dict(opts, host=host, port=hport))
-            cfg = dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive, bus=bus_cfg))
-            bus = hub.attach(cfg.drive.bus.channel)  # the servo in the hub's thread, no TCP
+            cfgs = [dataclasses.replace(c, drive=dataclasses.replace(c.drive, bus=bus_cfg))
+                    for c in cfgs]
+            # the nodes in the hub's thread, no TCP: one attachment each
+            buses = [hub.attach(bus_cfg.channel) for _ in cfgs]
             try:
-                return _serve_node(cfg, bus)
+                return _serve_nodes(cfgs, buses)
             finally:
-                bus.shutdown()
-        return _serve_node(cfg)
+                for bus in buses:
+                    bus.shutdown()
+        return _serve_nodes(cfgs)
     finally:
         hub.stop()
 

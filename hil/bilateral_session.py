@@ -221,8 +221,9 @@ class _Watched:
         return f
 
 
-class _Interrupted(Exception):
-    """SIGINT or SIGTERM during the set-up (open, enable, arming)."""
+class _Interrupted(BaseException):
+    """SIGINT or SIGTERM during the set-up (open, enable, arming); a BaseException, as
+    KeyboardInterrupt, so that no drive's failure handling takes it for the drive's error."""
 
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
@@ -402,10 +403,9 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
             for step in ("open", "enable"):
                 phase["now"] = step
                 for role in ROLES:
+                    _check_signal()  # one that came before this phase
                     try:
                         getattr(raw[role], step)()
-                    except (_Interrupted, KeyboardInterrupt):
-                        raise
                     except Exception as exc:  # named by role
                         raise _failure(role, exc) from exc
             if realtime:

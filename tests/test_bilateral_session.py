@@ -376,6 +376,20 @@ def test_arming_refuses_drives_that_cannot_keep_the_period(tmp_path):
     assert meta["metrics"]["cycles"] == 0 and rows_on_disk(tmp_path) == 0
 
 
+def test_sigint_while_arming_interrupts_without_control(tmp_path):
+    log: list = []
+    loaded = loaded_of("clock=realtime", "realtime.arming_cycles=1000",
+                       "realtime.arming_timeout_s=10", "realtime.arming_force=zero")
+    dm, ds = pair(loaded, log, master={"kind": "scripted"}, slave={"kind": "scripted"})
+    ds.hooks[5] = lambda: os.kill(os.getpid(), signal.SIGINT)
+    res = run_bilateral(loaded, tmp_path, drives=(dm, ds), handle_signals=True)
+    assert res.outcome == "interrupted" and res.stop_reason == "signal SIGINT"
+    assert res.exit_code == 130 and res.failed_drive is None
+    assert_both_stopped(dm, ds, log)
+    # the arming held both at zero force; the loop never ran
+    assert set(dm.forces) == set(ds.forces) == {0.0} and rows_on_disk(tmp_path) == 0
+
+
 # --------------------------------------------------------------------------------------------
 # two serial drives (two in-process virtual servos on loopback TCP)
 # --------------------------------------------------------------------------------------------

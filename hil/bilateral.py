@@ -22,6 +22,7 @@ from typing import Any, Literal, Optional
 
 import numpy as np
 
+from estimator_cy import RobotSide
 from hil._cycle import DelayLine
 from hil.config import (
     ConfigError,
@@ -128,6 +129,7 @@ class BilateralControllerConfig:
     prior_stiffness_N_per_m: float = num(0.0, 0.0, unit="N/m",
                                          doc="environment model before the RLS has one, 0 = none")
     prior_position_m: float = num(0.0, unit="m", doc="the prior's surface position")
+    slave_model: Literal["contact", "mass"] = "contact"
     force_reference: ForceReferenceConfig = field(default_factory=ForceReferenceConfig)
 
 
@@ -401,12 +403,14 @@ class History:
         self.ts = ts
         self.x = [x0] * self.n
         self.v = [0.0] * self.n
+        self.f = [0.0] * self.n
         self.head = 0
 
-    def push(self, x: float, v: float) -> None:
+    def push(self, x: float, v: float, f: float = 0.0) -> None:
         self.head = (self.head + 1) % self.n
         self.x[self.head] = x
         self.v[self.head] = v
+        self.f[self.head] = f
 
     def at(self, delay_s: float) -> tuple[float, float]:
         d = min(max(delay_s / self.ts, 0.0), self.n - 2.0)
@@ -415,6 +419,14 @@ class History:
         a, b = (self.head - i) % self.n, (self.head - i - 1) % self.n
         xs, vs = self.x, self.v
         return (xs[a] + frac * (xs[b] - xs[a]), vs[a] + frac * (vs[b] - vs[a]))
+
+    def force_at(self, delay_s: float) -> float:
+        """The force channel [N] ``delay_s`` [s] ago (linear interpolation)."""
+        d = min(max(delay_s / self.ts, 0.0), self.n - 2.0)
+        i = int(d)
+        fs = self.f
+        a, b = (self.head - i) % self.n, (self.head - i - 1) % self.n
+        return fs[a] + (d - i) * (fs[b] - fs[a])
 
 
 # --------------------------------------------------------------------------------------------
@@ -472,6 +484,13 @@ class BilateralLoop:
         self.rls = EnvironmentRLS(c.rls_forgetting, (c.prior_stiffness_N_per_m, 0.0,
                                                             c.prior_position_m))
         self.hist = History(int(c.history_s / ts) + 2, ts, self.x_s0)
+        # slave_model contact: the slave model is the nominal slave (its DOB and RFOB, no bias)
+        # against the environment model, simulated on the master (docs/bilateral.md)
+        self.model_robot: Any = None
+        if c.slave_model == "contact" and c.compensation in ("smith", "smith_adaptive"):
+            r = loaded.slave.robot
+            self.model_robot = RobotSide(ts, r.mass_kg, r.velocity_cutoff_rad_s,
+                                         r.dob_cutoff_rad_s, r.dob)
         self.rec = np.full((self.n, len(COLUMNS)), np.nan)
         self.first_valid_s = math.nan
         self.rows = 0
@@ -495,6 +514,9 @@ class BilateralLoop:
             xn, vn = h.x[h.head], h.v[h.head]
             xh, vh = h.at(delay)
             xp, vp = x_r + xn - xh, v_r + vn - vh
+            if self.model_robot is not None:
+                # Smith on the modelled RFOB force: f̃ = f_r + f_mod(t) - f_mod(t - T̂)
+                return xp, vp, f_r + h.f[h.head] - h.force_at(delay)
         elif comp == "cdob":
             xp, vp = x_r + cd["dx"], v_r + cd["dv"]
         else:
@@ -514,6 +536,7 @@ class BilateralLoop:
         side = cfg.environment.side
         xe_true = cfg.environment.position_m
         max_jump = cfg.estimator.max_jump_s
+        mrob = self.model_robot
         # what each side last received
         rx_m = [self.x_m0, 0.0, 0.0, 0.0, math.nan]          # at the slave
         rx_s = [self.x_s0, 0.0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0]  # at the master
@@ -603,12 +626,16 @@ class BilateralLoop:
                 d = cd["z"] - mn * gc * v_r
                 cd["dv"] = cd["dv"] + ts * d / mn
                 cd["dx"] = cd["dx"] + ts * cd["dv"]
+            if mrob is not None:
+                mrob.py_step(x_mod, 0.0)  # measure; the actuation below sets f_prev
+                self.hist.push(x_mod, mrob.v, -mrob.f_ext_est)
             xp, vp, fp = self._predict(delay, x_r, v_r, f_r, env, cd)
             if arch == "four_channel":
                 a_m = -0.5 * (kp * (x_m - xp) + kv * (v_m - vp)) - 0.5 * kf * (fh_m + fp) / mn
                 # the slave model: the slave's law, fed the master's values without delay
+                f_mod = self._fmod(x_mod, v_mod, env) if mrob is None else -mrob.f_ext_est
                 a_model = 0.5 * (kp * (x_m - x_mod) + kv * (v_m - v_mod)) \
-                    - 0.5 * kf * (fh_m + self._fmod(x_mod, v_mod, env)) / mn
+                    - 0.5 * kf * (fh_m + f_mod) / mn
             elif arch == "position_force":
                 a_m = -kf * (fh_m + fp) / mn - c.master_damping_1_s * v_m
                 a_model = kp * (x_m - x_mod) + kv * (v_m - v_mod)
@@ -617,15 +644,22 @@ class BilateralLoop:
                 f_ref = force_reference(c.force_reference, t)
                 a_model = kf * (f_ref - side * fp) / mn * side - c.force_damping_1_s * vp
                 u_s_cmd = mn * a_model
-            v_mod += ts * a_model
-            x_mod += ts * v_mod
-            if comp in ("smith", "smith_adaptive") and c.model_correction_rad_s > 0:
-                # the model T̂ ago should be the slave as received now
-                xh, vh = self.hist.at(delay)
-                g = c.model_correction_rad_s * ts
-                x_mod += g * (x_r - xh)
-                v_mod += g * (v_r - vh)
-            self.hist.push(x_mod, v_mod)
+            if mrob is not None:
+                # the nominal slave: u + f_dis applied, the environment model pushing back
+                f_app = mn * a_model + mrob.f_dis
+                mrob.f_prev = f_app
+                v_mod += ts * (f_app - self._fmod(x_mod, v_mod, env)) / mn
+                x_mod += ts * v_mod
+            else:
+                v_mod += ts * a_model
+                x_mod += ts * v_mod
+                if comp in ("smith", "smith_adaptive") and c.model_correction_rad_s > 0:
+                    # the model T̂ ago should be the slave as received now
+                    xh, vh = self.hist.at(delay)
+                    g = c.model_correction_rad_s * ts
+                    x_mod += g * (x_r - xh)
+                    v_mod += g * (v_r - vh)
+                self.hist.push(x_mod, v_mod)
             u_m = mn * a_m
             self.fwd.py_push(k, t, float(self.d1[k]), (x_m, v_m, fh_m, u_s_cmd, t))
             # ---- actuate: u + DOB, the operator's hand on the master

@@ -1,4 +1,4 @@
-description: "Bilateral 6: position-force bilateral control, self-correcting Smith, constant 0.2 s round trip"
+description: "Bilateral 6: position-force bilateral control, self-correcting Smith (slave model with its DOB against the environment identified online), constant 0.2 s round trip; Kf 0.5 and 40 1/s master damping, stable without delay"
 name: bilateral6-position-force-smith
 duration_s: 8.0
 sample_time_s: 0.001
@@ -20,9 +20,9 @@ bilateral:
   mass_kg: 0.5
   kp: 900.0
   kv: 60.0
-  kf: 1.0
+  kf: 0.5
   smith_delay_s: 0.2
-  master_damping_1_s: 5.0
+  master_damping_1_s: 40.0
 link:
   round_trip: {kind: constant, delay_s: 0.2}
 estimator: {window_s: 0.3, max_lag_s: 0.5, min_variance: 1.0e-12}

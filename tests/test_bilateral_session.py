@@ -399,10 +399,11 @@ ROBUST = {"feedback_timeout_s": 1.0, "heartbeat_timeout_s": 2.0}
 
 
 def robust(loaded, **drive):
-    """``loaded`` with both drive sections' time-outs (and ``drive``) replaced."""
+    """``loaded`` with both drive sections' time-outs (or those of ``drive``) replaced."""
     axes = {r: getattr(loaded, r) for r in ("master", "slave")}
     for r, a in axes.items():
-        axes[r] = dataclasses.replace(a, drive=dataclasses.replace(a.drive, **ROBUST, **drive))
+        axes[r] = dataclasses.replace(a, drive=dataclasses.replace(a.drive, **{**ROBUST,
+                                                                               **drive}))
     return dataclasses.replace(loaded, **axes)
 
 
@@ -494,6 +495,27 @@ def test_a_serial_slave_fault_stops_both_servos(tmp_path, serial_pair):
     assert servos[1].state is State.FAULT
     assert not dm.is_open and not ds.is_open
     assert run_json(tmp_path)["failed_drive"] == "slave"
+
+
+@pytest.mark.slow
+def test_a_serial_master_that_falls_silent_stops_both(tmp_path, serial_pair):
+    """The master's servo stops sending anything (no feedback, no heartbeat): its heartbeat
+    consumer ends the run with a safety stop naming it; the slave is disabled."""
+    loaded = robust(loaded_of(*SERIAL, duration=3.0), feedback_timeout_s=0.2,
+                    heartbeat_timeout_s=1.0)
+    servos, (dm, ds) = serial_pair(loaded)
+
+    def silence():
+        servos[0].silent = True
+
+    dm.hooks[400] = silence
+    res = run_bilateral(loaded, tmp_path, drives=(dm, ds))
+    assert res.outcome == "safety_stop" and res.failed_drive == "master", res.stop_reason
+    assert res.stop_reason.startswith("master drive: drive_timeout") and "heartbeat lost" in \
+        res.stop_reason
+    assert 400 <= rows_on_disk(tmp_path) < 400 + 50  # 1 s of 0.2 s waits: about 5 cycles
+    assert servos[1].state is State.SWITCH_ON_DISABLED
+    assert not dm.is_open and not ds.is_open
 
 
 @pytest.mark.slow

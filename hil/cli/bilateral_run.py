@@ -72,6 +72,11 @@ def maybe_run(args) -> int | None:
     print(f"  position error rms {mm('position_error_rms_m')} max {mm('position_error_max_m')}; "
           f"force error rms {fmt('force_error_rms_N', ' N')} ({fmt('force_error_rel_peak')} of "
           f"peak); penetration {mm('max_penetration_m')}; transparency {fmt('transparency')}")
+    arming = res.summary["arming"]
+    if arming.get("exchange_median_s") is not None:
+        print(f"  arming: {arming['cycles']} cycles, both exchanges median "
+              f"{arming['exchange_median_s'] * 1e6:.0f} us, p99 "
+              f"{arming['exchange_p99_s'] * 1e6:.0f} us")
     t = res.summary["timing"]
     if loaded.cfg.clock == "realtime" and "lateness_p99_s" in t:
         print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "

@@ -396,7 +396,7 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
     wall0 = time.perf_counter()
     res = None
     outcome, reason, failed = "completed", "", None
-    arming: dict = {"skipped": "lockstep clock"}
+    arming: dict = {"skipped": "not reached" if realtime else "lockstep clock"}
     rt_warnings: list[str] = []
     try:
         try:

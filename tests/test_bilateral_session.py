@@ -345,6 +345,22 @@ def test_missed_deadlines_counted_and_stale_feedback_after_a_stall_counted_apart
     assert t["stale_cycles_after_host_stall"] == {"master": 0, "slave": len(missed)}
 
 
+def test_stale_feedback_after_host_stalls_stops_only_after_four_watchdogs(tmp_path):
+    log: list = []
+    loaded = loaded_of()
+    watchdog = loaded.slave.safety.watchdog_cycles
+    # from cycle 200 on this process stalls every cycle and the slave's feedback is stale
+    clock = ScriptedClock(loaded.cfg.sample_time_s, dict.fromkeys(range(200, 1000), 1))
+    dm, ds = pair(loaded, log, slave={"stale_from": 200})
+    res = run_bilateral(loaded, tmp_path, drives=(dm, ds), clock=clock)
+    assert res.outcome == "safety_stop" and res.failed_drive == "slave"
+    n = bs.HOST_STALL_FACTOR * watchdog
+    assert res.stop_reason == (f"slave drive: watchdog: no fresh feedback for {n} cycles ({n} "
+                               f"of them right after stalls of this process)")
+    assert rows_on_disk(tmp_path) == 200 + n - 1
+    assert_both_stopped(dm, ds, log)
+
+
 def test_realtime_run_is_paced_by_the_wall_clock(tmp_path):
     loaded = loaded_of("clock=realtime", duration=0.3)
     res = run_bilateral(loaded, tmp_path)

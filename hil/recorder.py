@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil._csvfmt import format_rows
+from hil._csvfmt import format_into
 from hil._cycle import ALL_COLUMNS, COLUMNS, EXTRA_COLUMNS
 
 SAMPLES = "samples.csv"
@@ -53,6 +53,7 @@ KEEP = ("t", "x", "x_ref", "rtt_true", "rtt_est", "rtt_corr", "f_ext", "f_ext_es
         "lateness_s")
 _INDEX = {name: i for i, name in enumerate(ALL_COLUMNS)}
 _DIAG_COLS = [0] + [_INDEX[c] for c in EXTRA_COLUMNS]
+_SAMPLE_COLS = list(range(len(COLUMNS)))
 PARQUET_ROW_GROUP = 1 << 16  # rows (12 MiB buffered)
 _CHUNK_BYTES = 1 << 20  # CSV read block (memory: a few blocks in flight)
 #: run.json keys a reader relies on, and their types
@@ -104,11 +105,16 @@ class _CsvSink:
         self.diag = open(out_dir / DIAGNOSTICS, "wb")  # noqa: SIM115 (closed by close())
         self.diag.write((",".join(("t",) + EXTRA_COLUMNS) + "\n").encode())
         self.flush()
+        # each file's block formatted into a buffer reused block after block, written once
+        self._buf = bytearray()
+        self._cols = np.array(_SAMPLE_COLS, dtype=np.intp)
+        self._diag_cols = np.array(_DIAG_COLS, dtype=np.intp)
 
     def write(self, rec: np.ndarray, r0: int, r1: int) -> None:
-        self.samples.write(format_rows(rec, r0, r1, len(COLUMNS)))
-        diag = np.ascontiguousarray(rec[r0:r1, _DIAG_COLS])
-        self.diag.write(format_rows(diag, 0, diag.shape[0], diag.shape[1]))
+        for fh, cols in ((self.samples, self._cols), (self.diag, self._diag_cols)):
+            n = format_into(self._buf, rec, r0, r1, cols)
+            with memoryview(self._buf) as view:
+                fh.write(view[:n])
 
     def flush(self) -> None:
         self.samples.flush()

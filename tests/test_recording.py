@@ -347,3 +347,142 @@ def test_read_samples_decimates_with_min_max(tmp_path):
     assert got.columns["x"].size <= 520 and got.columns["x"].max() == 7.0
     assert got.columns["t"][0] == 0.0 and got.columns["t"][-1] == pytest.approx(9.999)
     assert got.columns["rtt_corr"].size == got.columns["t"].size  # diagnostics alike
+
+
+# -- the CSV number format ------------------------------------------------------------------
+_POW10 = [10.0 ** (i - 20) for i in range(40)]
+
+
+def _p10_as_written(n):
+    """10^n as the formatter has always taken it: a table for n in [-20, 20), 1.0 multiplied or
+    divided by 10.0 |n| times beyond."""
+    if -20 <= n < 20:
+        return _POW10[n + 20]
+    r = 1.0
+    for _ in range(abs(n)):
+        r = r * 10.0 if n > 0 else r / 10.0
+    return r
+
+
+_P10_REF = {n: _p10_as_written(n) for n in range(-320, 340)}
+
+
+def _format_as_written(v):
+    """The formatter as it was first written, in Python's doubles (the same IEEE operations
+    and libm's log10): the reference the compiled formatter must match byte for byte."""
+    if not math.isfinite(v):
+        return ""
+    if v == 0.0:
+        return "0"
+    sign = "-" if v < 0.0 else ""
+    v = abs(v)
+    e = math.floor(math.log10(v))
+    m = int(v * _P10_REF[8 - e] + 0.5)
+    if m >= 1000000000:
+        e += 1
+        m = int(v * _P10_REF[8 - e] + 0.5)
+    elif m < 100000000:
+        e -= 1
+        m = int(v * _P10_REF[8 - e] + 0.5)
+    d = str(m)
+    assert len(d) == 9
+    nd = len(d.rstrip("0")) or 1
+    if -5 <= e < 9:
+        if e >= 0:
+            out = d[:e + 1] + ("." + d[e + 1:nd] if nd > e + 1 else "")
+        else:
+            out = "0." + "0" * (-e - 1) + d[:nd]
+    else:
+        out = d[0] + ("." + d[1:nd] if nd > 1 else "") + f"e{e}"
+    return sign + out
+
+
+def _formatter_cases(n, seed=1):
+    """Doubles the formatter meets in recordings and at its edges: random bit patterns,
+    log-uniform magnitudes, near powers of ten (within ulps and within 1e-9), rounding ties
+    and carries (9.999999995), the plain/scientific bounds 1e-5 and 1e9, integers,
+    milliseconds; each with its negative."""
+    rng = np.random.default_rng(seed)
+    p = 10.0 ** rng.integers(-300, 309, n).astype(float)
+    ties = np.array([float(f"{a}5e{b}") for a, b in zip(rng.integers(10 ** 8, 10 ** 9, n // 20),
+                                                         rng.integers(-14, 14, n // 20))])
+    bounds = np.array([1e-5, 1e9, 1e-4, 1e8, 1.0, 10.0])[:, None] * (
+        1.0 + rng.uniform(-1e-8, 1e-8, (6, n // 20)))
+    v = np.concatenate([
+        rng.integers(0, 2 ** 64, n, dtype=np.uint64).view(np.float64),
+        10.0 ** rng.uniform(-300, 308.25, n),
+        10.0 ** rng.uniform(-12, 12, n),
+        p + rng.integers(-64, 65, n) * np.spacing(p),
+        p * (1.0 + rng.uniform(-1e-9, 1e-9, n)),
+        ties, bounds.ravel(),
+        10.0 ** rng.integers(-8, 12, n) * rng.integers(1, 10, n) * (1 - rng.uniform(0, 1e-8, n)),
+        rng.integers(-10 ** 12, 10 ** 12, n // 4).astype(float),
+        rng.integers(0, 10 ** 7, n // 4) * 1e-3,
+        [9.999999995, 9.9999999949999, 99999999.95, 999999999.5, 999999999.4999, 1e-5,
+         9.9999999999e-6, 1e9, 1e22, 1e23, 1.7976931348623157e308, 1e-300, 0.1, 1e-7],
+    ])
+    v = v[np.isfinite(v) & ~(np.abs(v) < 1e-300)]  # those: test_tiny_values_...
+    return np.concatenate([v, -v])
+
+
+def test_formatter_writes_what_it_always_wrote():
+    from hil._csvfmt import format_rows
+
+    v = _formatter_cases(130_000)
+    assert v.size > 1_500_000
+    got = format_rows(np.ascontiguousarray(v[:, None]), 0, v.size, 1).decode().split("\n")
+    assert got.pop() == ""
+    want = [_format_as_written(x) for x in v.tolist()]
+    bad = [(x, g, w) for x, g, w in zip(v.tolist(), got, want) if g != w]
+    assert not bad, f"{len(bad)} values written differently, e.g. {bad[:5]}"
+    back = np.array([float(g) for g in got])
+    assert np.all(np.abs(back - v) <= 5e-9 * np.abs(v))  # 9 significant digits
+
+
+def test_formatter_edge_values():
+    from hil._csvfmt import format_value
+
+    assert [format_value(x) for x in (0.0, -0.0, math.nan, math.inf, -math.inf)] == \
+        ["0", "0", "", "", ""]
+    assert [format_value(x) for x in (1.5, -2.25e-7, 1e-5, 9.9999999999e-6, 1e9, 999999999.4999,
+                                      9.999999995, 123456789012.0, 0.001, 1e22)] == \
+        ["1.5", "-2.25e-7", "0.00001", "0.00001", "1e9", "999999999", "10", "1.23456789e11",
+         "0.001", "1e22"]
+
+
+def test_tiny_values_take_correctly_rounded_digits():
+    # below about 1e-300 the written power of ten overflows: glibc's digits ("%.8e") instead
+    from hil._csvfmt import format_value
+
+    rng = np.random.default_rng(3)
+    v = np.concatenate([10.0 ** rng.uniform(-323.5, -300, 20_000),
+                        rng.integers(1, 2 ** 52, 20_000, dtype=np.uint64).view(np.float64),
+                        [5e-324, 2.2250738585072014e-308, 1e-301, 1e-310]])
+    v = np.concatenate([v, -v])
+    for x in v.tolist():
+        mant, exp = f"{x:.8e}".split("e")
+        mant = mant.rstrip("0").rstrip(".")
+        assert format_value(x) == f"{mant}e{int(exp)}", x
+
+
+def test_format_rows_and_columns_are_the_joined_values():
+    from hil._csvfmt import format_columns, format_into, format_rows, format_value
+
+    rec = _rec(500, seed=5)
+    rec[3, 4] = np.inf
+    rec[7, 2] = -0.0
+    rows = [",".join(format_value(x) for x in row[:18]) + "\n" for row in rec.tolist()]
+    assert format_rows(rec, 0, 500, 18).decode() == "".join(rows)
+    assert format_rows(rec, 100, 137, 18).decode() == "".join(rows[100:137])
+    assert format_rows(rec, 5, 5, 18) == b""
+    cols = [0, 20, 19, 24]
+    gathered = np.ascontiguousarray(rec[:, cols])
+    assert format_columns(rec, 10, 400, cols) == format_rows(gathered, 10, 400, len(cols))
+    buf, idx = bytearray(), np.array(cols, dtype=np.intp)
+    n = format_into(buf, rec, 0, 500, idx)
+    m = format_into(buf, rec, 0, 3, idx)  # the buffer is reused: only its start is written
+    assert bytes(buf[:m]) == format_rows(gathered, 0, 3, len(cols)) and n > m
+    with pytest.raises(IndexError):
+        format_columns(rec, 0, 10, [len(ALL_COLUMNS)])
+    with pytest.raises(IndexError):
+        format_rows(rec, 0, 501, 18)

@@ -245,26 +245,29 @@ def cli(capsys, *argv):
     return code, out, err
 
 
-def scenario_with(tmp_path, master: str, slave: str) -> Path:
+DRIVES = scenario_dir().parent / "drives"
+
+
+def scenario_with(tmp_path, master, slave) -> Path:
+    """The scenario with the drive files ``master`` and ``slave`` (paths)."""
     text = (scenario_dir() / f"{SCENARIO}.yaml").read_text()
-    drives = scenario_dir().parent / "drives"
     line = next(ln for ln in text.splitlines() if ln.startswith("drives:"))
     p = tmp_path / "s.yaml"
-    p.write_text(text.replace(line, f"drives: {{master: {drives / master}, slave: {slave}}}"))
+    p.write_text(text.replace(line, f"drives: {{master: {master}, slave: {slave}}}"))
     return p
 
 
 def test_mixed_kinds_exit_2_naming_the_key(capsys, tmp_path):
-    p = scenario_with(tmp_path, "virtual-servo-inprocess-master.yaml",
-                      str(scenario_dir().parent / "drives" / "direct-thesis-motor.yaml"))
+    p = scenario_with(tmp_path, DRIVES / "virtual-servo-inprocess-master.yaml",
+                      DRIVES / "direct-thesis-motor.yaml")
     code, _, err = cli(capsys, "check", str(p))
     assert code == 2 and "drives.slave" in err and "canopen" in err and "direct" in err
     assert "Traceback" not in err
 
 
 def test_same_node_id_twice_on_one_bus_exits_2(capsys, tmp_path):
-    master = scenario_dir().parent / "drives" / "virtual-servo-inprocess-master.yaml"
-    p = scenario_with(tmp_path, master.name, str(master))
+    master = DRIVES / "virtual-servo-inprocess-master.yaml"
+    p = scenario_with(tmp_path, master, master)
     for verb in ("check", "run"):
         code, _, err = cli(capsys, verb, str(p), "--out", str(tmp_path / "o")) \
             if verb == "run" else cli(capsys, verb, str(p))
@@ -274,9 +277,9 @@ def test_same_node_id_twice_on_one_bus_exits_2(capsys, tmp_path):
 
 def test_one_bus_with_two_settings_exits_2(capsys, tmp_path):
     slave = tmp_path / "slave.yaml"
-    inc = scenario_dir().parent / "drives" / "virtual-servo-inprocess-slave.yaml"
+    inc = DRIVES / "virtual-servo-inprocess-slave.yaml"
     slave.write_text(f"include: {inc}\ndrive:\n  bus: {{bitrate: 500000}}\n")
-    p = scenario_with(tmp_path, "virtual-servo-inprocess-master.yaml", str(slave))
+    p = scenario_with(tmp_path, DRIVES / "virtual-servo-inprocess-master.yaml", slave)
     code, _, err = cli(capsys, "check", str(p))
     assert code == 2 and "drives.slave" in err and "drive.bus" in err
 
@@ -292,3 +295,28 @@ def test_hil_servo_two_files_refuses_one_node_id_twice_and_two_buses(capsys, tmp
     direct = str(ROOT / "configs/drives/direct-thesis-motor.yaml")
     code, _, err = cli(capsys, "servo", master, direct)
     assert code == 2 and "drive.kind" in err
+
+
+def test_real_two_drive_example_and_its_slave_file_check(capsys, tmp_path):
+    """The commented slave file of configs/drives/real-cia402-two-drives.example.yaml, as
+    written there, makes a valid pair with it; the example alone as both drives is refused."""
+    import shutil
+
+    example = ROOT / "configs/drives/real-cia402-two-drives.example.yaml"
+    shutil.copy(example, tmp_path / example.name)
+    shutil.copy(ROOT / "virtual_servo/virtual_servo.eds", tmp_path / "my-drive.eds")
+    lines = example.read_text().splitlines()
+    start = lines.index("#   my-slave-drive.yaml:") + 1
+    block = []
+    for ln in lines[start:]:
+        if not ln.startswith("#     "):
+            break
+        block.append(ln[len("#     "):])
+    (tmp_path / "my-slave-drive.yaml").write_text("\n".join(block) + "\n")
+    p = scenario_with(tmp_path, tmp_path / example.name, tmp_path / "my-slave-drive.yaml")
+    code, out, err = cli(capsys, "check", str(p))
+    assert code == 0, err
+    assert "canopen/canopen drives" in out
+    p = scenario_with(tmp_path, tmp_path / example.name, tmp_path / example.name)
+    code, _, err = cli(capsys, "check", str(p))
+    assert code == 2 and "drives.slave" in err and "node 1" in err

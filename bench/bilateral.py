@@ -4,7 +4,9 @@ measured in this run (direct backend, lockstep, 1 kHz).
 - self-correcting Smith (correlation estimate) within 1.3x of the oracle (the same compensation
   fed the true effective round trip, ``delay_source: echo``) on position and force error, under
   a constant, a sinusoidal and a trace delay; first valid estimate within 1 s;
-- at the same gains, no compensation unstable or >= 3x worse on force error in stiff contact;
+- at the same gains, no compensation unstable or >= 3x worse on force error in stiff contact
+  (four-channel, position-force and remote force control; the four-channel row is not met, see
+  docs/bilateral.md "What this says, honestly");
 - remote force control: the self-correcting Smith within 5 % of the reference after settling
   under 0.2 + 0.05 sin t s, where the uncompensated loop oscillates or stops;
 - speed: a bilateral lockstep run at least 100x real time.
@@ -59,13 +61,19 @@ def main() -> int:
     o_none, none = run("bilateral2-none-constant")
     o_comp, comp = run("bilateral5a-self-correcting-constant")
     r = ratio(none["force_error_rms_N"], comp["force_error_rms_N"])
-    ok = o_none != "completed" or r >= 3.0
+    ok = o_comp == "completed" and (o_none != "completed" or r >= 3.0)
     ok_all &= ok
     rows.append(["4-channel, 0.2 s", o_none, f"{r:.2f}", verdict(ok)])
+    o_pn, pn = run("bilateral6b-position-force-none")
+    o_pc, pc = run("bilateral6-position-force-smith")
+    r = ratio(pn["force_error_rms_N"], pc["force_error_rms_N"])
+    ok = o_pc == "completed" and (o_pn != "completed" or r >= 3.0)
+    ok_all &= ok
+    rows.append(["position-force, 0.2 s", o_pn, f"{r:.2f}", verdict(ok)])
     o_fn, fn = run("bilateral7-force-none")
     o_fc, fc = run("bilateral8-force-self-correcting")
     r = ratio(fn["force_error_rms_N"], fc["force_error_rms_N"])
-    ok = o_fn != "completed" or r >= 3.0
+    ok = o_fc == "completed" and (o_fn != "completed" or r >= 3.0)
     ok_all &= ok
     rows.append(["remote force, 0.2 + 0.05 sin t s", o_fn,
                  "unstable" if o_fn != "completed" else f"{r:.2f}", verdict(ok)])

@@ -8,7 +8,8 @@ axes through the :class:`drivers.protocol.drive.Drive` API only (``sample``/``co
 the drives may be of any backend; the wiring lives in :mod:`hil.bilateral_session`.
 
 Signs: ``f̂ = -RobotSide.f_ext_est`` is the force an axis exerts on what touches it, + along
-+x. Units are SI throughout. The loop is plain Python per cycle (about 25 us per cycle).
++x. Units are SI throughout. The cycles run compiled (:mod:`hil._bilateral`, a few us per
+cycle); the operator, the RLS and the history classes here are its state and its reference.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import bisect
 import itertools
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -23,6 +25,7 @@ from typing import Any, Literal, Optional
 import numpy as np
 
 from estimator_cy import RobotSide
+from hil._bilateral import run_cycles
 from hil._cycle import DelayLine
 from hil.config import (
     ConfigError,
@@ -495,202 +498,12 @@ class BilateralLoop:
         self.first_valid_s = math.nan
         self.rows = 0
 
-    # -- the compensation ------------------------------------------------------------
-    def _fmod(self, x: float, v: float, env: tuple) -> float:
-        """The environment model's reaction force [N] at the slave model's x [m], v [m/s]."""
-        ke, be, xe = env
-        if not ke > 0.0:
-            return 0.0
-        side = self.cfg.environment.side
-        pen = side * (x - xe)
-        return side * (ke * pen + be * side * v) if pen > 0.0 else 0.0
-
-    def _predict(self, delay: float, x_r: float, v_r: float, f_r: float, env: tuple,
-                 cd: dict) -> tuple[float, float, float]:
-        """x̃_s [m], ṽ_s [m/s], f̃_s [N] from the slave's values as received."""
-        comp = self.c.compensation
-        if comp in ("smith", "smith_adaptive"):
-            h = self.hist
-            xn, vn = h.x[h.head], h.v[h.head]
-            xh, vh = h.at(delay)
-            xp, vp = x_r + xn - xh, v_r + vn - vh
-            if self.model_robot is not None:
-                # Smith on the modelled RFOB force: f̃ = f_r + f_mod(t) - f_mod(t - T̂)
-                return xp, vp, f_r + h.f[h.head] - h.force_at(delay)
-        elif comp == "cdob":
-            xp, vp = x_r + cd["dx"], v_r + cd["dv"]
-        else:
-            return x_r, v_r, f_r
-        return xp, vp, f_r + self._fmod(xp, vp, env) - self._fmod(x_r, v_r, env)
-
-    def run(self, should_stop=lambda: False) -> BilateralResult:
-        c, cfg, ts, mn = self.c, self.cfg, self.ts, self.mn
-        m, s = self.m, self.s
-        arch, comp = c.architecture, c.compensation
-        kp, kv, kf = c.kp, c.kv, c.kf
-        gc = c.cdob_cutoff_rad_s
-        ac = gc * ts / (1.0 + gc * ts)
-        adaptive = comp == "smith_adaptive"
-        echo_src = c.delay_source == "echo"
-        thr = c.contact_threshold_N
-        side = cfg.environment.side
-        xe_true = cfg.environment.position_m
-        max_jump = cfg.estimator.max_jump_s
-        mrob = self.model_robot
-        # what each side last received
-        rx_m = [self.x_m0, 0.0, 0.0, 0.0, math.nan]          # at the slave
-        rx_s = [self.x_s0, 0.0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0]  # at the master
-        fwd_out, bwd_out = self.fwd.out, self.bwd.out
-        cd = {"z": 0.0, "dx": 0.0, "dv": 0.0}
-        cd_init = False
-        x_mod = self.x_s0
-        v_mod = 0.0
-        a_model = 0.0
-        delay = c.smith_delay_s
-        last_raw = math.nan
-        u_s_cmd = 0.0
-        outcome, reason, k = "completed", "", 0
-        rec = self.rec
-        for k in range(self.n):
-            self.rows = k  # rows complete so far (what a drive error leaves on disk)
-            t = k * ts
-            if should_stop():
-                outcome, reason = "interrupted", "interrupted"
-                break
-            fb_m = m.drive.sample()
-            fb_s = s.drive.sample()
-            x_m, x_s = fb_m.position_m, fb_s.position_m
-            if not (math.isfinite(x_m) and math.isfinite(x_s)):
-                outcome, reason = "safety_stop", "non-finite position"
-                break
-            if not (m.lo <= x_m <= m.hi) or not (s.lo <= x_s <= s.hi):
-                outcome, reason = "safety_stop", (
-                    f"position limit: x_m {x_m:.4f} m, x_s {x_s:.4f} m at t {t:.3f} s")
-                break
-            m.robot.py_step(x_m, 0.0)
-            s.robot.py_step(x_s, 0.0)
-            v_m, v_s = m.robot.v, s.robot.v
-            fh_m, fh_s = -m.robot.f_ext_est, -s.robot.f_ext_est
-            # ---- slave side: the master's packet, the slave's control, the feedback
-            if self.fwd.py_receive(t):
-                rx_m = [float(fwd_out[i]) for i in range(FWD_WIDTH)]
-            if arch == "four_channel":
-                a_s = 0.5 * (kp * (rx_m[0] - x_s) + kv * (rx_m[1] - v_s)) \
-                    - 0.5 * kf * (rx_m[2] + fh_s) / mn
-                u_s = mn * a_s
-                echo = rx_m[1]
-            elif arch == "position_force":
-                u_s = mn * (kp * (rx_m[0] - x_s) + kv * (rx_m[1] - v_s))
-                echo = rx_m[1]
-            else:
-                u_s = rx_m[3]
-                echo = rx_m[3]
-            if side * fh_s > thr:
-                self.rls.update(x_s, v_s, side * fh_s)
-            ke, be, xe = self.rls.params()
-            self.bwd.py_push(k, t, float(self.d2[k]),
-                             (x_s, v_s, fh_s, echo, rx_m[4], ke, be, xe))
-            # ---- master side: the slave's packet, the estimate, the compensation, control
-            if self.bwd.py_receive(t):
-                rx_s = [float(bwd_out[i]) for i in range(BWD_WIDTH)]
-            x_r, v_r, f_r = rx_s[0], rx_s[1], rx_s[2]
-            rtt_true = t - rx_s[4] if math.isfinite(rx_s[4]) else math.nan
-            # the signal the slave echoes (v_m for bilateral, u_s for force control)
-            sig = v_m if arch != "force" else u_s_cmd
-            uf = self.lpf_u.step(sig)
-            yf = self.lpf_y.step(rx_s[3])
-            raw = math.nan
-            if self.estimator is not None:
-                lag = self.estimator.update(uf, yf)
-                raw = lag * ts if math.isfinite(lag) else math.nan
-            if adaptive:
-                if echo_src:
-                    src = rtt_true
-                    accept = math.isfinite(src)
-                else:
-                    src = raw
-                    accept = math.isfinite(raw) and (
-                        not math.isfinite(last_raw) or abs(raw - last_raw) <= max_jump)
-                    if math.isfinite(raw):
-                        last_raw = raw
-                if accept and not math.isfinite(self.first_valid_s):
-                    self.first_valid_s = t
-                delay = self.shaper.py_update(src if accept else math.nan, accept, 0.0)
-            env = (rx_s[5], rx_s[6], rx_s[7])
-            if comp == "cdob":
-                # d = LPF_gc(Mn a_mod + Mn gc v_r) - Mn gc v_r; Δv = ∫ d / Mn, Δx = ∫ Δv
-                if not cd_init:
-                    cd["z"] = mn * gc * v_r
-                    cd_init = True
-                cd["z"] += ac * (mn * a_model + mn * gc * v_r - cd["z"])
-                d = cd["z"] - mn * gc * v_r
-                cd["dv"] = cd["dv"] + ts * d / mn
-                cd["dx"] = cd["dx"] + ts * cd["dv"]
-            if mrob is not None:
-                mrob.py_step(x_mod, 0.0)  # measure; the actuation below sets f_prev
-                self.hist.push(x_mod, mrob.v, -mrob.f_ext_est)
-            xp, vp, fp = self._predict(delay, x_r, v_r, f_r, env, cd)
-            if arch == "four_channel":
-                a_m = -0.5 * (kp * (x_m - xp) + kv * (v_m - vp)) - 0.5 * kf * (fh_m + fp) / mn
-                # the slave model: the slave's law, fed the master's values without delay
-                f_mod = self._fmod(x_mod, v_mod, env) if mrob is None else -mrob.f_ext_est
-                a_model = 0.5 * (kp * (x_m - x_mod) + kv * (v_m - v_mod)) \
-                    - 0.5 * kf * (fh_m + f_mod) / mn
-            elif arch == "position_force":
-                a_m = -kf * (fh_m + fp) / mn - c.master_damping_1_s * v_m
-                a_model = kp * (x_m - x_mod) + kv * (v_m - v_mod)
-            else:
-                a_m = kp * (self.x_m0 - x_m) - kv * v_m
-                f_ref = force_reference(c.force_reference, t)
-                a_model = kf * (f_ref - side * fp) / mn * side - c.force_damping_1_s * vp
-                u_s_cmd = mn * a_model
-            if mrob is not None:
-                # the nominal slave: u + f_dis applied, the environment model pushing back
-                f_app = mn * a_model + mrob.f_dis
-                mrob.f_prev = f_app
-                v_mod += ts * (f_app - self._fmod(x_mod, v_mod, env)) / mn
-                x_mod += ts * v_mod
-            else:
-                v_mod += ts * a_model
-                x_mod += ts * v_mod
-                if comp in ("smith", "smith_adaptive") and c.model_correction_rad_s > 0:
-                    # the model T̂ ago should be the slave as received now
-                    xh, vh = self.hist.at(delay)
-                    g = c.model_correction_rad_s * ts
-                    x_mod += g * (x_r - xh)
-                    v_mod += g * (v_r - vh)
-                self.hist.push(x_mod, v_mod)
-            u_m = mn * a_m
-            self.fwd.py_push(k, t, float(self.d1[k]), (x_m, v_m, fh_m, u_s_cmd, t))
-            # ---- actuate: u + DOB, the operator's hand on the master
-            xh, f_h = self.op.force(t, x_m, v_m)
-            f_m = self._actuate(m, u_m)
-            f_s = self._actuate(s, u_s)
-            m.drive.command(f_m + f_h)
-            s.drive.command(f_s)
-            f_env = fb_s.contact_force_N
-            rec[k] = (t, xh, f_h, x_m, v_m, x_s, v_s, rx_m[0], x_r, xp, fh_m, fh_s, f_r, fp,
-                      f_env, u_m, u_s, rtt_true, raw, delay, rx_s[5],
-                      max(0.0, side * (x_s - xe_true)) if cfg.environment.enabled else 0.0)
-            if not (math.isfinite(u_m) and math.isfinite(u_s)):
-                outcome, reason = "safety_stop", "non-finite force"
-                k += 1
-                break
-        else:
-            k = self.n
-        return BilateralResult(outcome, reason, k, rec[:k])
-
-    @staticmethod
-    def _actuate(axis: Axis, u: float) -> float:
-        """u + f_dis (DOB), clamped; the DOB remembers the force it applied."""
-        r = axis.robot
-        f = u + (r.f_dis if r.dob_enabled else 0.0)
-        if not math.isfinite(f):
-            f = 0.0
-        lim = axis.force_limit
-        f = lim if f > lim else (-lim if f < -lim else f)
-        r.f_prev = f
-        return f
+    def run(self, should_stop: Callable[[], bool] = lambda: False) -> BilateralResult:
+        """Step both axes, the link and the controllers to the end or a stop (the cycles in
+        the compiled :func:`hil._bilateral.run_cycles`); the rows recorded so far stay in
+        ``rec`` (and ``rows``) when a drive raises."""
+        outcome, reason, k = run_cycles(self, should_stop)
+        return BilateralResult(outcome, reason, k, self.rec[:k])
 
 
 # --------------------------------------------------------------------------------------------

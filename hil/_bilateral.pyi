@@ -1,0 +1,10 @@
+"""Type stub for the compiled bilateral cycles (hil/_bilateral.pyx)."""
+from collections.abc import Callable
+from typing import Any
+
+ARCH_CODES: dict[str, int]
+COMP_CODES: dict[str, int]
+
+def run_cycles(loop: Any, should_stop: Callable[[], bool]) -> tuple[str, str, int]:
+    """Run a :class:`hil.bilateral.BilateralLoop` to its end or a stop: (outcome,
+    stop_reason, rows), the rows written into ``loop.rec``."""

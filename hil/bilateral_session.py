@@ -190,6 +190,12 @@ class _Watched:
         self.stale_total = self.stale_host_total = 0
         self.last_force = 0.0  # last force commanded [N], for the ramp-down
 
+    def __getattr__(self, name: str) -> Any:
+        # anything else (kind, enabled, last_feedback, ...) is the drive's own
+        if name == "drive":  # not set yet (a copy being built): no recursion
+            raise AttributeError(name)
+        return getattr(self.drive, name)
+
     def sample(self) -> Any:
         try:
             fb = self.drive.sample()

@@ -80,6 +80,9 @@ class SharedCanopenBus:
         self._errors: dict[CanopenDrive, DriveError] = {}
         self._sync_count = 0
         self._skipped = False
+        self._owners_parts: list = []
+        self._owners_map: dict = {}
+        self._logging = False  # any open drive writes a CAN log
         #: counters: SYNCs sent, frames routed to no attached node
         self.stats = {"syncs": 0, "unrouted": 0}
 
@@ -119,6 +122,7 @@ class SharedCanopenBus:
             self._sync_count = 0
         if drive not in self._open:
             self._open.append(drive)
+        self._logging = any(d._logger is not None for d in self._open)
         return self.bus, self.network
 
     def release(self, drive: CanopenDrive) -> None:
@@ -130,6 +134,8 @@ class SharedCanopenBus:
             self.network.nodes.pop(drive.node_id, None)
         if drive in self._open:
             self._open.remove(drive)
+        self._owners_parts = []
+        self._logging = any(d._logger is not None for d in self._open)
         if self._open:
             return
         self._stop_notifier()
@@ -150,6 +156,7 @@ class SharedCanopenBus:
     def ensure_sdo(self, error_listener_factory) -> Any:
         """The notifier running (canopen's listeners, the drives' frame logs, the error
         listener ``error_listener_factory()``); returns the error listener."""
+        self._owners_parts = []  # the SDO phase may remap the PDOs
         if self.notifier is None:
             assert self.network is not None and self.bus is not None
             listeners: list = list(self.network.listeners)
@@ -249,22 +256,36 @@ class SharedCanopenBus:
             self._sync_count = (self._sync_count + cycles - 1) % 240 + 1
         self._skipped = True
 
+    def _owners(self, parts: list[CanopenDrive]) -> dict:
+        """TPDO COB-ID -> (drive, decoder) of the cyclic drives; kept while the same drives
+        are cyclic (a mapping changes only in the SDO phase, which drops it)."""
+        if parts != self._owners_parts:
+            self._owners_parts = list(parts)
+            self._owners_map = {cob: (d, dec) for d in parts for cob, dec in d._decoders.items()}
+        return self._owners_map
+
     def _cycle(self, trigger: CanopenDrive) -> None:
         bus = self.bus
         if bus is None:
             raise DriveBusError(f"{trigger.where}: the shared bus is not open")
         self.ensure_cyclic()
         self._skipped = False
+        results = self._results
         parts = [d for d in self._open if d is trigger or d._cyclic]
         for d in parts:
             d._in_cyclic = True
-            self._results.pop(d, None)
+            results.pop(d, None)
+        logging_on = self._logging
         try:
             # frames that came between cycles: heartbeat/EMCY count, TPDOs are late
-            late_before = {d: d.stats["late_tpdo"] for d in parts}
-            while (msg := bus.recv(0.0)) is not None:
-                self._route_other(msg, late=True, trigger=trigger)
-            backlog = {d: d.stats["late_tpdo"] != late_before[d] for d in parts}
+            backlog: dict | None = None
+            msg = bus.recv(0.0)
+            if msg is not None:
+                late_before = {d: d.stats["late_tpdo"] for d in parts}
+                while msg is not None:
+                    self._route_other(msg, late=True, trigger=trigger)
+                    msg = bus.recv(0.0)
+                backlog = {d: d.stats["late_tpdo"] != late_before[d] for d in parts}
             if self.sync_counter:
                 self._sync_count = self._sync_count % 240 + 1
                 sync = bytes((self._sync_count,))
@@ -273,32 +294,39 @@ class SharedCanopenBus:
             sync_msg = can.Message(arbitration_id=L.COB_SYNC, data=sync, is_extended_id=False,
                                    is_rx=False)
             out = []
+            senders = []
             for d in parts:
-                pending, d._pending_rpdo = d._pending_rpdo, None
+                pending = d._pending_rpdo
                 if pending is not None:
-                    out.append((d, pending))
+                    d._pending_rpdo = None
+                    out.append(pending)
+                    senders.append(d)
+            out.append(sync_msg)
             try:
-                send_batch(bus, [m for _, m in out] + [sync_msg])
+                send_batch(bus, out)
             except TRANSPORT_ERRORS as exc:
                 raise self.bus_error(exc, "sending the RPDOs and SYNC") from None
             self.stats["syncs"] += 1
-            for d, m in out:
-                if d._logger is not None:
-                    d._log_frame(m)
-            for d in parts:
-                if d._logger is not None:
-                    d._log_frame(sync_msg)
-            got = {d: 0 for d in parts}
-            waiting = {d for d in parts if d._all_bits}
-            owners = {cob: (d, dec) for d in parts for cob, dec in d._decoders.items()}
+            if logging_on:
+                for d, m in zip(senders, out):
+                    if d._logger is not None:
+                        d._log_frame(m)
+                for d in parts:
+                    if d._logger is not None:
+                        d._log_frame(sync_msg)
+            got = dict.fromkeys(parts, 0)
+            waiting = len(parts)
+            owners = self._owners(parts)
             deadline = time.monotonic() + max(d.feedback_timeout_s for d in parts)
             while waiting:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                msg = bus.recv(remaining)
+                msg = bus.recv(0.0)  # queued already (in-process), else wait for it
                 if msg is None:
-                    break
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    msg = bus.recv(remaining)
+                    if msg is None:
+                        break
                 hit = owners.get(msg.arbitration_id)
                 if hit is None or msg.is_remote_frame or msg.is_error_frame:
                     self._route_other(msg, late=False, trigger=trigger)
@@ -311,16 +339,19 @@ class SharedCanopenBus:
                 raw = d._raw
                 for o, v in zip(dec.objects, dec.struct.unpack_from(msg.data)):
                     raw[o] = v
-                bits = got[d] | dec.bit
-                got[d] = bits
-                if bits == d._all_bits:
-                    waiting.discard(d)
+                before = got[d]
+                bits = before | dec.bit
+                if bits != before:
+                    got[d] = bits
+                    if bits == d._all_bits:
+                        waiting -= 1
         except TRANSPORT_ERRORS as exc:
             raise self.bus_error(exc, "receiving") from None
+        count = self._sync_count
         for d in parts:
-            d._sync_count = self._sync_count
+            d._sync_count = count
             try:
-                self._results[d] = d._finish_cycle(got[d], backlog[d])
+                results[d] = d._finish_cycle(got[d], backlog[d] if backlog else False)
             except DriveError as exc:
                 self._errors.setdefault(d, exc)
 

@@ -122,7 +122,8 @@ def test_canopen_scenario_runs_from_the_cli(capsys, tmp_path):
 
 def test_two_nodes_over_the_hub_from_one_servo_process(tmp_path):
     with servo_process(HUB[0], str(ROOT / HUB[1]), hub=True, timeout=60.0) as servo:
-        assert "servo node 5 ready" in servo.output and "servo node 6 ready" in servo.output
+        wait_for_line(servo, "servo node 6 ready")  # both nodes are up before the first line
+        assert "servo node 5 ready" in servo.output
         loaded = on_port(load("duration_s=3.0", drives=hub_drives()), servo.hub_port)
         dm, ds = open_axes(loaded)
         res = run_bilateral(loaded, tmp_path, drives=(dm, ds))
@@ -132,6 +133,14 @@ def test_two_nodes_over_the_hub_from_one_servo_process(tmp_path):
     assert dm.stats["missed"] == ds.stats["missed"] == 0
     # the disable reached both nodes
     assert states == {5: State.SWITCH_ON_DISABLED, 6: State.SWITCH_ON_DISABLED}
+
+
+def wait_for_line(servo, text: str, timeout: float = 30.0) -> None:
+    """Until the servo process has printed ``text`` (its output is drained in a thread)."""
+    deadline = time.monotonic() + timeout
+    while text not in servo.output:
+        assert time.monotonic() < deadline, servo.output
+        time.sleep(0.01)
 
 
 def _state_by_sdo(port: int, node_id: int) -> State | None:

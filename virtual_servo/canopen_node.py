@@ -29,6 +29,7 @@ from drivers.protocol.cia301 import (
 from drivers.protocol.cia402 import Mode, State
 from virtual_servo.drive_core import DriveCoreView, VirtualDriveCore
 from virtual_servo.lifecycle import stop_on_signals
+from virtual_servo.syncbus import SyncBus
 
 log = logging.getLogger("virtual_servo.canopen")
 
@@ -140,12 +141,15 @@ class VirtualServoNode(DriveCoreView):
             (0x6060, 0): core.set_mode,
             (0x6072, 0): core.set_max_torque,
         }
-        self._rebuild_rpdo()
         self._cob_sync = L.COB_SYNC
         self._cob_nmt = L.COB_NMT
         self._cob_sdo = L.COB_SDO_RX + node_id
         self._cob_hb = L.COB_HEARTBEAT + node_id
         self._cob_emcy = L.COB_EMCY + node_id
+        #: on ``hilsync`` the bus is filtered to the frames this node acts on (the other nodes'
+        #: PDOs of a shared channel are not handed to it)
+        self._filter_bus = isinstance(bus, SyncBus)
+        self._rebuild_rpdo()
 
         # boot: boot-up frame, then PRE-OPERATIONAL with heartbeat
         self._send(self._cob_hb, L.heartbeat_payload(L.HB_BOOTUP))
@@ -186,6 +190,8 @@ class VirtualServoNode(DriveCoreView):
             self._notifier.stop(1.0)
         elif hasattr(self.bus, "set_handler"):
             self.bus.set_handler(None)
+        if self._filter_bus:
+            self.bus.set_filters(None)
         self._timer.join(1.0)
         self._network.nodes.pop(self.node_id, None)
         self._od_node.remove_network()
@@ -379,6 +385,10 @@ class VirtualServoNode(DriveCoreView):
             if pdo.valid and pdo.objects:
                 table[pdo.cob_id] = (pdo.struct, [self._rpdo_setters[o] for o in pdo.objects])
         self._rpdo_by_cob = table
+        if self._filter_bus:
+            ids = {self._cob_sync, self._cob_nmt, self._cob_sdo, *table}
+            self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                                  for i in sorted(ids)])
 
     def _pdo_of(self, index: int) -> tuple[_Pdo, bool] | None:
         for base, lst in ((0x1400, self._rpdo), (0x1600, self._rpdo),

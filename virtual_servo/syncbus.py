@@ -20,7 +20,8 @@ from typing import Any
 
 import can
 
-_channels: dict[str, list[SyncBus]] = {}
+#: channel -> its bus objects (a tuple, replaced on attach/detach: a send reads it unlocked)
+_channels: dict[str, tuple[SyncBus, ...]] = {}
 _channels_lock = threading.Lock()
 
 
@@ -29,6 +30,7 @@ class SyncBus(can.BusABC):
 
     def __init__(self, channel: str = "hilsync0", receive_own_messages: bool = False,
                  **kwargs: Any) -> None:
+        self._accept: frozenset[int] | None = None  # exact ids of the filters (set by them)
         super().__init__(channel=channel, **kwargs)
         self.channel = str(channel)
         self.channel_info = f"hilsync channel {self.channel}"
@@ -38,15 +40,30 @@ class SyncBus(can.BusABC):
         self._handler: Callable[[can.Message], object] | None = None
         self._open = True
         with _channels_lock:
-            _channels.setdefault(self.channel, []).append(self)
+            _channels[self.channel] = (*_channels.get(self.channel, ()), self)
 
     def set_handler(self, handler: Callable[[can.Message], object] | None) -> None:
         """Deliver frames to ``handler(msg)`` synchronously instead of queueing them."""
         self._handler = handler
 
+    def _apply_filters(self, filters) -> None:
+        """python-can's filters, applied to handed frames too (as a kernel filter would): a
+        set of exact standard ids is checked with one lookup."""
+        self._accept = None
+        if filters and all(f.get("can_mask") == 0x7FF and f.get("extended") is False
+                           for f in filters):
+            self._accept = frozenset(f["can_id"] for f in filters)
+
     def _deliver(self, msg: can.Message) -> None:
-        if self._handler is not None:
-            self._handler(msg)
+        handler = self._handler
+        if handler is not None:
+            acc = self._accept
+            if acc is not None:
+                if msg.arbitration_id not in acc or msg.is_extended_id:
+                    return
+            elif self._filters is not None and not self._matches_filters(msg):
+                return
+            handler(msg)
             return
         with self._cond:
             self._queue.append(msg)
@@ -65,8 +82,7 @@ class SyncBus(can.BusABC):
         if not self._open:
             raise can.CanOperationError("hilsync bus is shut down")
         now = time.time()
-        with _channels_lock:
-            peers = list(_channels.get(self.channel, ()))
+        peers = _channels.get(self.channel, ())
         copy = None
         for peer in peers:
             if peer is self:
@@ -76,6 +92,14 @@ class SyncBus(can.BusABC):
             if copy is None:
                 copy = self._copy(msg, now, True)
             peer._deliver(copy)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can's ``recv``; a frame already queued is returned at once when no filters
+        are set (the lockstep cycle reads its TPDOs this way)."""
+        q = self._queue
+        if q and self._filters is None:
+            return q.popleft()
+        return super().recv(timeout)
 
     def _recv_internal(self, timeout: float | None):
         q = self._queue
@@ -96,10 +120,10 @@ class SyncBus(can.BusABC):
         self._open = False
         self._handler = None
         with _channels_lock:
-            peers = _channels.get(self.channel, [])
-            if self in peers:
-                peers.remove(self)
-            if not peers:
+            peers = tuple(b for b in _channels.get(self.channel, ()) if b is not self)
+            if peers:
+                _channels[self.channel] = peers
+            else:
                 _channels.pop(self.channel, None)
         with self._cond:
             self._cond.notify_all()

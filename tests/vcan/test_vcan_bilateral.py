@@ -3,6 +3,7 @@ one servo process, the session's two drives on ONE socket (drivers/canopen_netwo
 per cycle (runs inside the vcan guest here). Bounds as tests/test_bilateral_canopen.py."""
 import dataclasses
 import json
+import time
 
 import can
 import numpy as np
@@ -37,7 +38,10 @@ def test_two_nodes_on_one_vcan_socket_match_the_direct_backend(vcan_channel, tmp
     logs = {role: tmp_path / f"{role}.asc" for role in ("master", "slave")}
     with servo_process(MASTER, str(ROOT / SLAVE), "--set", f"drive.bus.channel={vcan_channel}",
                        timeout=60.0) as servo:
-        assert "servo node 6 ready" in servo.output
+        deadline = time.monotonic() + 30.0  # both nodes are up before the first ready line
+        while "servo node 6 ready" not in servo.output:
+            assert time.monotonic() < deadline, servo.output
+            time.sleep(0.01)
         shared = SharedCanopenBus(loaded.master.drive.bus)
         dm = open_drive(loaded.master, network=shared, can_log=str(logs["master"]))
         ds = open_drive(loaded.slave, network=shared, can_log=str(logs["slave"]))

@@ -147,8 +147,11 @@ cdef class DelayLine:
         self.sent = self.lost = self.dropped = self.delivered = self.overflow = 0
 
     cdef void push(self, int64_t seq, double t, double delay, double* values) noexcept nogil:
-        cdef Py_ssize_t i, j
+        # ring indices wrap by one subtraction (head < cap, size <= cap): no division
+        cdef Py_ssize_t i, j, cap = self.cap
         cdef double arr
+        cdef double* arrival = &self.arrival[0]
+        cdef double* row
         self.sent += 1
         if self.loss > 0.0 and uniform(&self.rng) < self.loss:
             self.lost += 1
@@ -161,34 +164,58 @@ cdef class DelayLine:
         # Packets in flight that would arrive no earlier than this newer one can never be
         # delivered (delivery does not reorder): drop them now, so the queue stays sorted by
         # arrival time and receive() is O(1) amortised.
-        while self.size > 0 and self.arrival[(self.head + self.size - 1) % self.cap] >= arr:
+        while self.size > 0:
+            i = self.head + self.size - 1
+            if i >= cap:
+                i -= cap
+            if not (arrival[i] >= arr):
+                break
             self.size -= 1
             self.dropped += 1
-        if self.size == self.cap:
-            self.head = (self.head + 1) % self.cap
+        if self.size == cap:
+            self.head += 1
+            if self.head == cap:
+                self.head = 0
             self.size -= 1
             self.overflow += 1
-        i = (self.head + self.size) % self.cap
-        self.arrival[i] = arr
+        i = self.head + self.size
+        if i >= cap:
+            i -= cap
+        arrival[i] = arr
         self.seq[i] = seq
+        row = &self.payload[i, 0]
         for j in range(self.width):
-            self.payload[i, j] = values[j]
+            row[j] = values[j]
         self.size += 1
 
     cdef bint receive(self, double t) noexcept nogil:
-        cdef Py_ssize_t n = 0, i, j
+        cdef Py_ssize_t n = 0, i, j, cap = self.cap
         cdef double tt = t + 1e-9
-        while n < self.size and self.arrival[(self.head + n) % self.cap] <= tt:
+        cdef const double* arrival = &self.arrival[0]
+        cdef const double* row
+        cdef double* out
+        while n < self.size:
+            i = self.head + n
+            if i >= cap:
+                i -= cap
+            if not (arrival[i] <= tt):
+                break
             n += 1
         if n == 0:
             return False
-        i = (self.head + n - 1) % self.cap
+        i = self.head + n - 1
+        if i >= cap:
+            i -= cap
+        row = &self.payload[i, 0]
+        out = &self.out[0]
         for j in range(self.width):
-            self.out[j] = self.payload[i, j]
+            out[j] = row[j]
         self.out_seq = self.seq[i]
         self.dropped += n - 1
         self.delivered += 1
-        self.head = (self.head + n) % self.cap
+        self.head += n
+        if self.head >= cap:
+            self.head -= cap
         self.size -= n
         return True
 
@@ -234,6 +261,8 @@ cdef class LoopCore:
     cdef Py_ssize_t mask
     cdef readonly double[:, ::1] rec
     cdef readonly Py_ssize_t n, k
+    # the record row of cycle row_k (the next one when the cycles run in order)
+    cdef Py_ssize_t row_k, row_next
     # safety
     cdef readonly double force_limit, min_pos, max_pos, following_limit
     cdef readonly Py_ssize_t force_limit_cycles, saturated_cycles
@@ -295,6 +324,8 @@ cdef class LoopCore:
         self.rec = rec
         self.n = cycles
         self.k = 0
+        self.row_k = 0
+        self.row_next = 0
         self.force_limit = params.force_limit_N
         self.min_pos = params.min_position_m
         self.max_pos = params.max_position_m
@@ -447,7 +478,9 @@ cdef class LoopCore:
         elif self.pend_clean < self.pend_len:
             self.pend_clean += 1
         self.pend_val[self.pend_pos] = cv.rtt_corr
-        self.pend_pos = (self.pend_pos + 1) % self.pend_len
+        self.pend_pos += 1
+        if self.pend_pos == self.pend_len:
+            self.pend_pos = 0
         # oldest pending estimate, usable only if no contact was seen since it was made
         cv.rtt_corr = self.pend_val[self.pend_pos] if self.pend_clean >= self.pend_len else NAN
         # consistency gate: an isolated jump (a spurious peak for one evaluation) is ignored;
@@ -556,35 +589,35 @@ cdef class LoopCore:
 
     cdef void _record(self, CycleVars* cv) noexcept nogil:
         """One row of the record buffer."""
-        cdef Py_ssize_t row = cv.row
-        self.rec[row, C_T] = cv.t
-        self.rec[row, C_XREF] = cv.x_ref
-        self.rec[row, C_VREF] = cv.v_ref
-        self.rec[row, C_X] = cv.x
-        self.rec[row, C_V] = self.robot.v
-        self.rec[row, C_XFB] = cv.x_fb
-        self.rec[row, C_XPRED] = self.master.x_pred
-        self.rec[row, C_U] = self.master.u
-        self.rec[row, C_UF] = self.master.u_f
-        self.rec[row, C_YF] = self.master.y_f
-        self.rec[row, C_D] = self.master.d_cdob
-        self.rec[row, C_RTT] = cv.rtt_echo
-        self.rec[row, C_RTTEST] = cv.delay if (
+        cdef double* r = &self.rec[cv.row, 0]
+        r[C_T] = cv.t
+        r[C_XREF] = cv.x_ref
+        r[C_VREF] = cv.v_ref
+        r[C_X] = cv.x
+        r[C_V] = self.robot.v
+        r[C_XFB] = cv.x_fb
+        r[C_XPRED] = self.master.x_pred
+        r[C_U] = self.master.u
+        r[C_UF] = self.master.u_f
+        r[C_YF] = self.master.y_f
+        r[C_D] = self.master.d_cdob
+        r[C_RTT] = cv.rtt_echo
+        r[C_RTTEST] = cv.delay if (
             self.adaptive or self.master.kind == KIND_SMITH) else (
                 self.shaper.value if self.estimate else NAN)
-        self.rec[row, C_R] = cv.r
-        self.rec[row, C_FAPP] = cv.f
-        self.rec[row, C_FDIS] = self.robot.f_dis
-        self.rec[row, C_FEXT] = cv.f_ext_true
-        self.rec[row, C_FEXTEST] = self.robot.f_ext_est
-        self.rec[row, C_RTTCORR] = cv.rtt_corr
-        self.rec[row, C_RTTECHO] = cv.rtt_echo
-        self.rec[row, C_REASON] = cv.reason
-        self.rec[row, C_FRESH] = 1.0 if cv.fresh else 0.0
-        self.rec[row, C_LATE] = cv.lateness_s
-        self.rec[row, C_FWDAGE] = ((cv.k - self.applied_seq) * self.ts
-                                   if self.applied_seq >= 0 else NAN)
-        self.rec[row, C_CONF] = self.shaper.confidence if (self.adaptive or self.estimate) else NAN
+        r[C_R] = cv.r
+        r[C_FAPP] = cv.f
+        r[C_FDIS] = self.robot.f_dis
+        r[C_FEXT] = cv.f_ext_true
+        r[C_FEXTEST] = self.robot.f_ext_est
+        r[C_RTTCORR] = cv.rtt_corr
+        r[C_RTTECHO] = cv.rtt_echo
+        r[C_REASON] = cv.reason
+        r[C_FRESH] = 1.0 if cv.fresh else 0.0
+        r[C_LATE] = cv.lateness_s
+        r[C_FWDAGE] = ((cv.k - self.applied_seq) * self.ts
+                       if self.applied_seq >= 0 else NAN)
+        r[C_CONF] = self.shaper.confidence if (self.adaptive or self.estimate) else NAN
 
     cdef double _run_cycle(self, double x, double f_ext_true, bint fresh,
                            double lateness_s) except? -1.0 nogil:
@@ -593,7 +626,11 @@ cdef class LoopCore:
         cv.k = self.k
         cv.t = cv.k * self.ts
         cv.ii = cv.k & self.mask
-        cv.row = cv.k % self.rec.shape[0]
+        # the record row k % rows, without a division while the cycles run in order
+        if cv.k == self.row_k:
+            cv.row = self.row_next
+        else:
+            cv.row = cv.k % self.rec.shape[0]
         cv.x = x
         cv.f_ext_true = f_ext_true
         cv.fresh = fresh
@@ -612,6 +649,10 @@ cdef class LoopCore:
         self._safety(&cv)
         self._record(&cv)
         self.k = cv.k + 1
+        self.row_k = self.k
+        self.row_next = cv.row + 1
+        if self.row_next == self.rec.shape[0]:
+            self.row_next = 0
         return cv.f
 
     def cycle(self, double x, double f_ext_true, bint fresh, double lateness_s):

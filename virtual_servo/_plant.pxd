@@ -15,6 +15,8 @@ cdef class Plant:
     cdef uint64_t _rng
     cdef uint64_t _seed
     cdef double _x0, _v0
+    # the last sine of the bias ripple and the last sub-step decay factor, with their arguments
+    cdef double _sin_arg, _sin_val, _exp_arg, _exp_val
 
     cdef double _bias(self, double x) noexcept nogil
     cdef double _contact(self, double x, double v) noexcept nogil

@@ -7,7 +7,7 @@ Within a sub-step the linear part (mass and viscous friction under a constant fo
 exactly; the nonlinear forces (magnet bias ripple, Coulomb friction, contact) are held at their
 value at the start of the sub-step.
 """
-from libc.math cimport sin, exp, fabs, floor, M_PI, isfinite
+from libc.math cimport sin, exp, fabs, floor, M_PI, isfinite, NAN, signbit
 from libc.stdint cimport uint64_t, int64_t
 from estimator_cy._rng cimport gauss
 
@@ -69,6 +69,8 @@ cdef class Plant:
         self.applied_force = 0.0
         self.saturated = False
         self._rng = self._seed * <uint64_t>0x2545F4914F6CDD1D + <uint64_t>1
+        self._sin_arg = NAN
+        self._exp_arg = NAN
         # the forces at the initial state (a plant may start inside the contact object)
         self.bias_now = self._bias(self.x)
         self.contact_force = self._contact(self.x, self.v)
@@ -77,7 +79,13 @@ cdef class Plant:
             self.friction_now -= self.coulomb * self.v / (fabs(self.v) + self.coulomb_velocity)
 
     cdef inline double _bias(self, double x) noexcept nogil:
-        return self.bias_force + self.ripple_force * sin(2.0 * M_PI * x / self.ripple_period + self.ripple_phase)
+        # the last sine is kept: a period's first sub-step is at the position where the last
+        # period ended (bias_now), so one sine in five is not computed twice (same values)
+        cdef double arg = 2.0 * M_PI * x / self.ripple_period + self.ripple_phase
+        if arg != self._sin_arg or signbit(arg) != signbit(self._sin_arg):  # sin(-0) is -0
+            self._sin_arg = arg
+            self._sin_val = sin(arg)
+        return self.bias_force + self.ripple_force * self._sin_val
 
     cdef inline double _contact(self, double x, double v) noexcept nogil:
         cdef double pen, f
@@ -112,7 +120,12 @@ cdef class Plant:
         if self.force_noise_std > 0.0:
             noise = self.force_noise_std * gauss(&self._rng)
         if b > 0.0:
-            e = exp(-b * h / m)  # the same every sub-step
+            # the same every sub-step, and every period while b, h, m stay (kept)
+            e = -b * h / m
+            if e != self._exp_arg:
+                self._exp_arg = e
+                self._exp_val = exp(e)
+            e = self._exp_val
         for _k in range(self.substeps):
             fb = self._bias(self.x)
             fc = self._contact(self.x, self.v)

@@ -78,6 +78,8 @@ def run_cycles(loop, should_stop):
     cdef bint adaptive = comp == COMP_SMITH_ADAPTIVE
     cdef bint smith = comp == COMP_SMITH or comp == COMP_SMITH_ADAPTIVE
     cdef bint echo_src = c.delay_source == "echo"
+    cdef bint fused = c.delay_source == "fused"
+    cdef double fused_age = c.fused_max_age_s, t_rx = NAN
     cdef double thr = c.contact_threshold_N
     cdef double side = cfg.environment.side
     cdef double xe_true = cfg.environment.position_m
@@ -238,6 +240,7 @@ def run_cycles(loop, should_stop):
             if bwd_receive(t):
                 rxs0, rxs1, rxs2, rxs3 = bwd_out[0], bwd_out[1], bwd_out[2], bwd_out[3]
                 rxs4, rxs5, rxs6, rxs7 = bwd_out[4], bwd_out[5], bwd_out[6], bwd_out[7]
+                t_rx = t
             x_r = rxs0
             v_r = rxs1
             f_r = rxs2
@@ -256,6 +259,12 @@ def run_cycles(loop, should_stop):
                 if echo_src:
                     src = rtt_true
                     accept = isfinite(src)
+                elif fused and isfinite(rtt_true) and t - t_rx <= fused_age:
+                    # the echoed stamp, present and fresh; the correlation keeps its jump gate
+                    src = rtt_true
+                    accept = True
+                    if isfinite(raw):
+                        last_raw = raw
                 else:
                     src = raw
                     accept = isfinite(raw) and (

@@ -114,7 +114,9 @@ class BilateralControllerConfig:
 
     architecture: Literal["four_channel", "position_force", "force"] = "four_channel"
     compensation: Literal["none", "cdob", "smith", "smith_adaptive"] = "none"
-    delay_source: Literal["correlation", "echo"] = "correlation"
+    delay_source: Literal["correlation", "echo", "fused"] = "correlation"
+    fused_max_age_s: float = num(0.05, 0.0, unit="s",
+                                 doc="fused: the echo while the last feedback is this fresh")
     smith_delay_s: float = num(0.0, 0.0, 10.0, unit="s", doc="fixed Smith / adaptive start")
     mass_kg: float = num(0.5, 0.0, lo_open=True, unit="kg", doc="nominal mass Mn")
     kp: float = num(900.0, 0.0, unit="1/s^2")

@@ -121,23 +121,25 @@ def test_history_reads_past_interpolated():
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name, pos_rms, force_rel, peak", [
-    ("bilateral1-no-delay", 0.0003, 0.03, 15.0),
-    ("bilateral2-none-constant", 0.002, 0.15, 15.0),
-    ("bilateral3-cdob-constant", 0.002, 0.25, 15.0),
-    ("bilateral4-smith-right", 0.002, 0.15, 15.0),
-    ("bilateral5a-self-correcting-constant", 0.002, 0.15, 15.0),
-    ("bilateral5b-self-correcting-sine", 0.002, 0.2, 15.0),
-    ("bilateral5c-self-correcting-sine-known-environment", 0.0003, 0.2, 8.0),
-    ("bilateral6-position-force-smith", 0.004, 0.4, 35.0),  # a first-contact peak
+@pytest.mark.parametrize("name, pos_rms, force_rel, peak, pen", [
+    ("bilateral1-no-delay", 0.0003, 0.03, 15.0, 0.003),
+    ("bilateral2-none-constant", 0.002, 0.15, 15.0, 0.003),
+    ("bilateral3-cdob-constant", 0.002, 0.25, 15.0, 0.003),
+    ("bilateral4-smith-right", 0.001, 0.25, 10.0, 0.003),
+    ("bilateral4b-smith-wrong", 0.001, 0.25, 10.0, 0.003),
+    ("bilateral5a-self-correcting-constant", 0.001, 0.25, 10.0, 0.003),
+    ("bilateral5b-self-correcting-sine", 0.001, 0.25, 10.0, 0.003),
+    ("bilateral5c-self-correcting-sine-known-environment", 0.0003, 0.2, 8.0, 0.003),
+    ("bilateral6-position-force-smith", 0.0005, 0.25, 10.0, 0.003),
+    ("bilateral6b-position-force-none", 0.003, 0.3, 50.0, 0.01),  # the contact bounces
 ])
-def test_bilateral_scenarios_complete_within_bounds(name, pos_rms, force_rel, peak):
+def test_bilateral_scenarios_complete_within_bounds(name, pos_rms, force_rel, peak, pen):
     res, m = run(name)
     assert res.outcome == "completed", res.stop_reason
     assert m["position_error_rms_m"] < pos_rms
     assert m["force_error_rel_peak"] < force_rel
     assert 4.0 < m["peak_contact_force_N"] < peak  # the operator did push into the wall
-    assert m["max_penetration_m"] < (0.005 if "position-force" in name else 0.003)
+    assert m["max_penetration_m"] < pen
 
 
 def test_no_delay_is_transparent():
@@ -153,13 +155,115 @@ def test_self_correcting_estimate_finds_round_trip():
 
 
 def test_remote_force_control_uncompensated_fails_self_correcting_holds():
+    """Under 0.2 + 0.05 sin t s the uncompensated force loop runs away; the self-correcting
+    Smith on the slave model with its DOB against the identified wall holds 5 N within 5 %
+    (after settling: from 1 s after the ramp) and no more than 1 s after the ramp ends."""
     res, _ = run("bilateral7-force-none")
     assert res.outcome == "safety_stop" and "position limit" in res.stop_reason
     res, m = run("bilateral8-force-self-correcting")
     assert res.outcome == "completed", res.stop_reason
-    assert m["force_error_rel_peak"] < 0.3
-    f = res.rec[5000:, COL["f_hat_s"]]
-    assert abs(float(np.mean(f)) - 5.0) < 1.0
+    assert m["force_error_rel_peak"] < 0.05
+    f = res.rec[2000:, COL["f_hat_s"]]
+    assert np.all(np.abs(f - 5.0) < 0.25)
+    assert abs(float(np.mean(res.rec[2000:, COL["f_env"]])) + 5.0) < 0.1  # the true force
+
+
+@pytest.mark.parametrize("sets", [
+    ("environment.stiffness_N_per_m=2000",),
+    ("environment.stiffness_N_per_m=20000", "link.jitter_s=0.003"),
+    ("link.round_trip={kind: trace, file: %s}" % (scenario_dir().parent / "traces" /
+                                                   "wifi-congestion.csv"),),
+])
+def test_remote_force_control_holds_other_walls_and_delays(sets):
+    res, m = run("bilateral8-force-self-correcting", *sets)
+    assert res.outcome == "completed", res.stop_reason
+    assert m["force_error_rel_peak"] < 0.05
+
+
+def test_remote_force_control_needs_the_contact_model():
+    """The slave model as a free mass (the wall and the DOB's leak of it left out) is the
+    naive Smith model: stable with its correction term, but far from the reference."""
+    _, contact = run("bilateral8-force-self-correcting")
+    _, mass = run("bilateral8-force-self-correcting", "bilateral.slave_model=mass")
+    assert mass["force_error_rms_N"] > 10 * contact["force_error_rms_N"]
+    assert mass["force_error_rel_peak"] > 0.05
+
+
+def test_remote_force_control_fixed_smith_wrong_delay_fails():
+    """A fixed Smith predictor 50 ms short of the 0.2 s round trip runs away (the thesis's
+    scenario 3, in force control); the same predictor set right holds the force."""
+    res, _ = run("bilateral8b-force-smith-wrong")
+    assert res.outcome == "safety_stop"
+    res, m = run("bilateral8b-force-smith-wrong", "bilateral.smith_delay_s=0.2")
+    assert res.outcome == "completed", res.stop_reason
+    assert m["force_error_rel_peak"] < 0.05
+
+
+def test_position_force_uncompensated_is_three_times_worse():
+    """Position-force at the gains of bilateral 6: stable and transparent-ish without delay;
+    under 0.2 s the reflected force arrives a round trip late and the contact bounces, while
+    the self-correcting Smith keeps the force error at least 3x lower."""
+    _, nodelay = run("bilateral6b-position-force-none",
+                     "link.round_trip={kind: constant, delay_s: 0.0}")
+    res_n, none = run("bilateral6b-position-force-none")
+    res_c, comp = run("bilateral6-position-force-smith")
+    assert res_c.outcome == "completed", res_c.stop_reason
+    assert nodelay["force_error_rel_peak"] < 0.05
+    assert none["force_error_rms_N"] > 3 * comp["force_error_rms_N"]
+    assert none["peak_contact_force_N"] > 3 * comp["peak_contact_force_N"]
+
+
+def test_four_channel_force_error_floor_is_the_operators_force_change():
+    """With the environment model right the slave reproduces the master's force a T1 later,
+    so the force error f̂_m(t) + f̂_s(t - T2) is the operator's own force change over one round
+    trip (docs/bilateral.md): the reason no compensation can be 3x better than none here."""
+    res, m = run("bilateral5c-self-correcting-sine-known-environment",
+                 "link.round_trip={kind: constant, delay_s: 0.2}")
+    rec = res.rec
+    f_m, f_s = rec[:, COL["f_hat_m"]], rec[:, COL["f_hat_s"]]
+    follow = f_s[1100:] + f_m[1000:-100]  # f̂_s(t) + f̂_m(t - T1)
+    change = f_m[1200:] - f_m[1000:-200]  # f̂_m(t) - f̂_m(t - T)
+    assert float(np.sqrt(np.mean(follow ** 2))) < 0.2 * m["force_error_rms_N"]
+    assert float(np.sqrt(np.mean(change ** 2))) == pytest.approx(m["force_error_rms_N"], rel=0.1)
+
+
+def test_fused_delay_source_uses_fresh_echo():
+    res, m = run("bilateral5b-self-correcting-sine", "bilateral.delay_source=fused")
+    assert res.outcome == "completed", res.stop_reason
+    assert m["first_valid_s"] is not None and m["first_valid_s"] < 0.5
+    assert m["delay_used_rmse_s"] < 0.005
+    _, oracle = run("bilateral5b-self-correcting-sine", "bilateral.delay_source=echo")
+    assert m["force_error_rms_N"] == pytest.approx(oracle["force_error_rms_N"], rel=0.05)
+
+
+def test_compiled_loop_matches_the_reference_parts():
+    """The compiled cycles keep the operator, the RLS and the history of hil.bilateral: the
+    recorded hand force is Operator.force, and the RLS fed the recorded contact samples ends
+    where the loop's (written back) did."""
+    loaded = load_bilateral(scenario("bilateral5a-self-correcting-constant"))
+    res = run_bilateral(loaded)
+    rec = res.rec
+    op = Operator(loaded.cfg.operator, loaded.master.plant.initial_position_m)
+    for k in range(0, len(rec), 97):
+        xh, fh = op.force(rec[k, COL["t"]], rec[k, COL["x_m"]], rec[k, COL["v_m"]])
+        assert (xh, fh) == (rec[k, COL["x_h"]], rec[k, COL["f_h"]])
+    from hil.bilateral_session import build_loop
+
+    loop, drives = build_loop(loaded)
+    for d in drives:
+        d.open()
+        d.enable()
+    out = loop.run()
+    assert np.array_equal(out.rec, rec, equal_nan=True)  # deterministic
+    c = loaded.cfg.bilateral
+    ref = EnvironmentRLS(c.rls_forgetting, (c.prior_stiffness_N_per_m, 0.0, c.prior_position_m))
+    side = loaded.cfg.environment.side
+    for x, v, f in rec[:, [COL["x_s"], COL["v_s"], COL["f_hat_s"]]]:
+        if side * f > c.contact_threshold_N:
+            ref.update(x, v, side * f)
+    assert ref.samples == loop.rls.samples > 100
+    assert ref.theta == loop.rls.theta
+    assert loop.hist.head == len(rec) % loop.hist.n
 
 
 # --------------------------------------------------------------------------------------------

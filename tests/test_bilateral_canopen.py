@@ -43,6 +43,7 @@ FORCE_RMS_N = 0.015
 TRANSPARENCY = 0.01
 PEAK_N = 0.05
 FAULT_AT_CYCLE = 300
+DRIVES = scenario_dir().parent / "drives"
 
 
 def load(*sets: str, drives=INPROC):
@@ -86,12 +87,25 @@ def assert_matches_direct(res, direct) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def test_two_nodes_in_process_match_the_direct_backend(tmp_path):
-    loaded = load()
+def on_interface(loaded, interface: str):
+    """The loaded scenario with both drives' bus (and so their in-process nodes') on
+    python-can interface ``interface``."""
+    def fix(axis):
+        bus = dataclasses.replace(axis.drive.bus, interface=interface)
+        return dataclasses.replace(axis, drive=dataclasses.replace(axis.drive, bus=bus))
+    return dataclasses.replace(loaded, master=fix(loaded.master), slave=fix(loaded.slave))
+
+
+@pytest.mark.parametrize("interface", ["hilsync", "virtual"])
+def test_two_nodes_in_process_match_the_direct_backend(interface, tmp_path):
+    """hilsync hands frames over synchronously; python-can's virtual bus has the nodes read
+    in notifier threads, so the TPDOs of both nodes arrive in any order."""
+    sets = () if interface == "hilsync" else ("duration_s=3.0",)
+    loaded = on_interface(load(*sets), interface)
     dm, ds = open_axes(loaded)
     assert dm._shared is ds._shared is not None  # equal drive.bus sections: one bus
     res = run_bilateral(loaded, tmp_path, drives=(dm, ds))
-    direct = run_bilateral(load(drives=None))
+    direct = run_bilateral(load(*sets, drives=None))
     assert_matches_direct(res, direct)
     # each node saw exactly one SYNC per cycle, and the session sent no other
     n = len(res.rec)
@@ -225,6 +239,24 @@ def test_slave_node_going_silent_stops_both_axes_and_disables_both(tmp_path):
     assert nm.state is ns.state is State.SWITCH_ON_DISABLED
 
 
+def test_slave_that_never_answers_in_open_leaves_the_master_disabled_and_closed(tmp_path):
+    """Node 9 is not on the bus: the slave's open times out; the master, opened already on the
+    shared bus, is disabled and closed, and the bus is shut down."""
+    slave = tmp_path / "slave.yaml"
+    slave.write_text(f"include: {DRIVES / 'virtual-servo-inprocess-slave.yaml'}\n"
+                     "drive: {node_id: 9, virtual_servo: none, sdo_timeout_s: 0.2}\n")
+    loaded = load_bilateral(scenario_with(tmp_path, DRIVES / "virtual-servo-inprocess-master.yaml",
+                                          slave), [])
+    dm, ds = open_axes(loaded)
+    shared = dm._shared
+    res = run_bilateral(loaded, tmp_path / "o", drives=(dm, ds))
+    assert res.outcome == "error" and res.summary["failed_drive"] == "slave"
+    assert "node 9" in res.stop_reason
+    assert not (dm.enabled or dm.is_open or ds.is_open)
+    assert shared.bus is None and shared.network is None
+    assert dm.companions[0].node.state is State.SWITCH_ON_DISABLED
+
+
 def test_hub_servo_killed_mid_run_stops_both_axes(tmp_path):
     with servo_process(HUB[0], str(ROOT / HUB[1]), hub=True, timeout=60.0) as servo:
         loaded = on_port(load("duration_s=60.0", drives=hub_drives()), servo.hub_port)
@@ -252,9 +284,6 @@ def cli(capsys, *argv):
     code = main(list(argv))
     out, err = capsys.readouterr()
     return code, out, err
-
-
-DRIVES = scenario_dir().parent / "drives"
 
 
 def scenario_with(tmp_path, master, slave) -> Path:

@@ -164,26 +164,32 @@ class RunStats:
         self.contact_rows = 0
         self.force_err = _Moments()
         self.lateness = QuantileSketch()
-        self._rows = np.empty((STATS_BLOCK, len(USED)))
+        # the used columns gathered column by column: the metrics then work on contiguous
+        # columns (the same values, in the same order)
+        self._cols = np.empty((len(USED), STATS_BLOCK))
         self._pending = 0
 
     def add(self, block: np.ndarray) -> None:
         """Rows of the record buffer (columns :data:`ALL_COLUMNS`), in cycle order (copied:
         the block may be reused once this returns)."""
         i, n = 0, block.shape[0]
+        cols = self._cols
         while i < n:
-            m = min(n - i, STATS_BLOCK - self._pending)
-            self._rows[self._pending:self._pending + m] = block[i:i + m, _USED_INDEX]
-            self._pending += m
+            p = self._pending
+            m = min(n - i, STATS_BLOCK - p)
+            rows = block[i:i + m]
+            for j, c in enumerate(_USED_INDEX):
+                cols[j, p:p + m] = rows[:, c]
+            self._pending = p + m
             i += m
             if self._pending == STATS_BLOCK:
                 self._drain()
 
     def _drain(self) -> None:
         if self._pending:
-            rows = self._rows[:self._pending]
+            cols = self._cols[:, :self._pending]
             self._pending = 0
-            self.add_columns({name: rows[:, j] for j, name in enumerate(USED)})
+            self.add_columns({name: cols[j] for j, name in enumerate(USED)})
 
     def add_columns(self, c: dict) -> None:
         """The same from columns; each metric is taken where its columns are present."""

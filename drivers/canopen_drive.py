@@ -3,7 +3,10 @@
 Set-up goes through canopen's SDO client and NMT master, the cycle through raw frames: SYNC
 out, this cycle's TPDOs in (decoded with ``struct.Struct`` compiled from the drive's mapping),
 RPDO1 (controlword + target torque) per command. How the bus changes hands between the two
-phases, the batching on socketcand and the error rules: ``docs/canopen.md``.
+phases, the batching on socketcand and the error rules: ``docs/canopen.md``. Several drives on
+one bus (a bilateral session's two nodes) attach to a
+:class:`drivers.canopen_network.SharedCanopenBus` instead: one bus, one Network, one SYNC per
+cycle, frames routed by COB-ID (``docs/bilateral.md``, "Backends").
 """
 from __future__ import annotations
 

@@ -5,7 +5,10 @@ lockstep, with the recording written (CSV) and without a recording directory (as
 its points), alternating the per-cycle path (Python calls the drive and the cycle every sample)
 and the fast path (LoopCore.run_block: blocks of cycles between flushes in compiled code), and
 prints the best and median cost per cycle of each and the ratio of the best, measured in the
-same run. Target: the fast path at least 5x faster per cycle; the recordings are identical.
+same run: wall time (run.json's wall_s), and the main thread's CPU time of the same runs
+(``time.thread_time`` around the cycles: on a busy shared host, time preempted by other
+processes counts in the wall time only). Target: the fast path at least 5x faster per cycle;
+the recordings are identical. Where the time goes: bench/fastpath_breakdown.py.
 
     python bench/fastpath.py [--repeat 5] [--duration 10]
 """
@@ -16,6 +19,7 @@ import hashlib
 import statistics
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 from _common import scenario_path, table, verdict
@@ -27,25 +31,41 @@ SCENARIOS = ("thesis4-cdob", "thesis7-self-correcting-sine")
 TARGET = 5.0
 
 
-class PerCycleSession(Session):
+class FastSession(Session):
+    """The session as it runs (the fast path), the CPU time of its cycles kept [s]."""
+
+    cycles_cpu_s = 0.0
+
+    def _cycles(self, clock, bar):
+        t0 = time.thread_time()
+        try:
+            return super()._cycles(clock, bar)
+        finally:
+            self.cycles_cpu_s = time.thread_time() - t0
+
+
+class PerCycleSession(FastSession):
     """The same session without the fast path."""
 
     def _block_cycles(self) -> bool:
         return False
 
 
-def run_once(cls, name: str, overrides: list[str], record: bool) -> tuple[float, str]:
-    """(wall time per cycle [us], digest of samples.csv + diagnostics.csv or "")."""
+def run_once(cls, name: str, overrides: list[str], record: bool) -> tuple[float, float, str]:
+    """(wall and CPU time per cycle [us], digest of samples.csv + diagnostics.csv or "")."""
     cfg = load_config(scenario_path(name), overrides)
     with tempfile.TemporaryDirectory() as d:
-        res = cls(cfg, out_dir=d if record else None).run()
+        s = cls(cfg, out_dir=d if record else None)
+        res = s.run()
         if res.outcome != "completed":
             raise SystemExit(f"{name}: run ended {res.outcome}: {res.stop_reason}")
         h = hashlib.sha256()
         if record:
             for f in ("samples.csv", "diagnostics.csv"):
                 h.update((Path(d) / f).read_bytes())
-    return res.summary["wall_s"] / res.summary["cycles"] * 1e6, h.hexdigest() if record else ""
+    n = res.summary["cycles"]
+    return (res.summary["wall_s"] / n * 1e6, s.cycles_cpu_s / n * 1e6,
+            h.hexdigest() if record else "")
 
 
 def main(argv=None) -> int:
@@ -57,13 +77,15 @@ def main(argv=None) -> int:
     rows, ok_all = [], True
     for name in SCENARIOS:
         for record in (True, False):
-            slow, fast, digests = [], [], set()
+            slow, fast, slow_cpu, fast_cpu, digests = [], [], [], [], set()
             for _ in range(args.repeat):
-                us, dg = run_once(PerCycleSession, name, overrides, record)
+                us, cpu, dg = run_once(PerCycleSession, name, overrides, record)
                 slow.append(us)
+                slow_cpu.append(cpu)
                 digests.add(dg)
-                us, dg = run_once(Session, name, overrides, record)
+                us, cpu, dg = run_once(FastSession, name, overrides, record)
                 fast.append(us)
+                fast_cpu.append(cpu)
                 digests.add(dg)
             ratio = min(slow) / min(fast)
             same = len(digests) == 1
@@ -72,10 +94,13 @@ def main(argv=None) -> int:
             rows.append([name, "csv" if record else "none",
                          f"{min(slow):.2f} / {statistics.median(slow):.2f}",
                          f"{min(fast):.2f} / {statistics.median(fast):.2f}", f"{ratio:.1f}x",
+                         f"{min(slow_cpu):.2f} / {min(fast_cpu):.2f}",
+                         f"{min(slow_cpu) / min(fast_cpu):.1f}x",
                          ("yes" if same else "NO") if record else "-", f">= {TARGET:g}x",
                          verdict(ok)])
     print(table(rows, ["scenario (1 kHz)", "recording", "per-cycle us (best / median)",
-                       "fast us (best / median)", "ratio", "identical", "target", ""]))
+                       "fast us (best / median)", "ratio", "CPU us (per-cycle / fast)",
+                       "CPU ratio", "identical", "target", ""]))
     return 0 if ok_all else 1
 
 

@@ -103,6 +103,14 @@ cdef class Plant:
         """Advance one period ``ts`` with the commanded motor force ``force_cmd`` [N]."""
         self.advance(force_cmd)
 
+    def step_many(self, const double[::1] forces):
+        """Advance one period ``ts`` per element of ``forces`` [N], as :meth:`step` each
+        (compiled, without the GIL: replays and timing of the plant alone)."""
+        cdef Py_ssize_t i
+        with nogil:
+            for i in range(forces.shape[0]):
+                self.advance(forces[i])
+
     cdef void advance(self, double force_cmd) noexcept nogil:
         cdef double f = force_cmd
         cdef double h = self.ts / self.substeps

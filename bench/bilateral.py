@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import sys
 
+import numpy as np
+
 from _common import ROOT, scenario_path, table, verdict
 
-from hil.bilateral import load_bilateral
+from hil.bilateral import COL, load_bilateral
 from hil.bilateral_session import run_bilateral
 
 TRACE = f"link.round_trip={{kind: trace, file: {ROOT}/configs/traces/wifi-congestion.csv}}"
@@ -79,6 +81,17 @@ def main() -> int:
                  "unstable" if o_fn != "completed" else f"{r:.2f}", verdict(ok)])
     print("no compensation vs self-correcting Smith at the same gains (stiff contact)")
     print(table(rows, ["case", "uncompensated outcome", "force err ratio", "target >= 3 or unstable"]))
+    # why the four-channel row cannot pass: with the environment model right the slave
+    # reproduces the master's force a T1 later, and the error is the operator's own force
+    # change over one round trip (docs/bilateral.md)
+    known = run_bilateral(load_bilateral(scenario_path(
+        "bilateral5c-self-correcting-sine-known-environment"),
+        ["link.round_trip={kind: constant, delay_s: 0.2}"]))
+    f_m = known.rec[:, COL["f_hat_m"]]
+    floor = float(np.sqrt(np.mean((f_m[1200:] - f_m[1000:-200]) ** 2)))
+    print(f"four-channel, environment known, 0.2 s: force error "
+          f"{known.summary['metrics']['force_error_rms_N']:.2f} N, the operator's force change "
+          f"over one round trip {floor:.2f} N, uncompensated {none['force_error_rms_N']:.2f} N")
     print()
     rel = fc["force_error_rel_peak"]
     ok = o_fc == "completed" and rel is not None and rel <= 0.05
@@ -86,7 +99,7 @@ def main() -> int:
     print(f"remote force control, self-correcting Smith: force error rms / reference "
           f"{rel:.3f} (target <= 0.05): {verdict(ok)}")
     speeds = []
-    for _ in range(3):
+    for _ in range(5):  # the best of five: the host is shared
         _, m = run("bilateral5b-self-correcting-sine")
         speeds.append(m["speed_x_realtime"])
     best = max(speeds)

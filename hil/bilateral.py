@@ -129,11 +129,14 @@ class BilateralControllerConfig:
     contact_threshold_N: float = num(0.5, 0.0, unit="N", doc="RLS and penetration: in contact")
     rls_forgetting: float = num(0.999, 0.9, 1.0, doc="RLS forgetting factor lambda")
     model_correction_rad_s: float = num(5.0, 0.0, unit="rad/s",
-                                        doc="Smith: pull the slave model toward the slave as "
-                                            "received a round trip later, 0 = off")
+                                        doc="Smith on slave_model mass: pull the slave model "
+                                            "toward the slave as received a round trip "
+                                            "later, 0 = off")
     prior_stiffness_N_per_m: float = num(0.0, 0.0, unit="N/m",
                                          doc="environment model before the RLS has one, 0 = none")
     prior_position_m: float = num(0.0, unit="m", doc="the prior's surface position")
+    # the Smith predictor's slave model: the nominal slave with its DOB/RFOB against the
+    # identified environment (contact), or the free nominal mass (mass; docs/bilateral.md)
     slave_model: Literal["contact", "mass"] = "contact"
     force_reference: ForceReferenceConfig = field(default_factory=ForceReferenceConfig)
 

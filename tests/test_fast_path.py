@@ -5,6 +5,7 @@ from __future__ import annotations
 import signal
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hil.config import load_config
@@ -110,3 +111,43 @@ def test_a_signal_between_blocks_stops_both_paths_alike(tmp_path):
         assert 0 < s.core.k < cfg.cycles
         ends[cls] = (s.core.k, s.drive.cycles, s.drive.plant.x, s._loop.last_f, _files(out))
     assert ends[Session] == ends[PerCycleSession]
+
+
+def _thesis_plant(**kw):
+    from virtual_servo._plant import Plant
+
+    args = dict(viscous=2.0, bias_force=1.5, ripple_force=0.3, ripple_period=0.02,
+                force_limit=100.0, encoder_resolution=1e-6, substeps=4)
+    args.update(kw)
+    return Plant(1e-3, 0.5, **args)
+
+
+def test_plant_step_many_is_step_per_force():
+    # the compiled replay the breakdown bench times is step() force by force
+    forces = 5.0 * np.sin(np.arange(3000) * 0.01) + np.where(np.arange(3000) % 97 == 0, 300, 0)
+    forces[1234] = np.nan  # non-finite: 0 N, as step() takes it
+    a, b = _thesis_plant(), _thesis_plant()
+    for f in forces.tolist():
+        a.step(f)
+    b.step_many(np.ascontiguousarray(forces))
+    assert (a.x, a.v, a.t, a.applied_force, a.bias_now) == (b.x, b.v, b.t, b.applied_force,
+                                                             b.bias_now)
+
+
+def test_plant_kept_sine_and_decay_follow_changed_attributes():
+    # the plant keeps its last ripple sine and sub-step decay factor keyed on their arguments:
+    # attributes changed from Python between periods are taken at once, as by a fresh plant
+    a = _thesis_plant()
+    for _ in range(200):
+        a.step(3.0)
+    a.ripple_phase, a.viscous, a.mass = 0.4, 3.0, 0.6
+    a.x = a.x + 1e-4
+    b = _thesis_plant(ripple_phase=0.4, viscous=3.0, x0=a.x, v0=a.v)
+    b.mass = 0.6
+    unchanged = _thesis_plant(x0=a.x, v0=a.v)  # the old attributes from the same state
+    for _ in range(300):
+        a.step(-2.0)
+        b.step(-2.0)
+        unchanged.step(-2.0)
+    assert (a.x, a.v) == (b.x, b.v)
+    assert unchanged.x != a.x  # the changed attributes did change the motion

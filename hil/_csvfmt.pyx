@@ -23,7 +23,6 @@ from libc.math cimport isfinite, floor, log10
 from libc.stdint cimport int64_t, uint64_t, uint32_t, uint16_t
 from libc.string cimport memcpy
 from libc.stdio cimport snprintf
-from cpython.bytearray cimport PyByteArray_AS_STRING
 import numpy as np
 
 
@@ -272,6 +271,7 @@ cdef Py_ssize_t _into(bytearray out, const double[:, ::1] block, Py_ssize_t star
     """Rows start:stop, columns cols, as CSV lines at the start of ``out`` (grown when too
     small); returns the number of bytes."""
     cdef Py_ssize_t nrows = stop - start, need, n
+    cdef unsigned char[::1] view
     cdef char* buf
     cdef const double* data
     if nrows <= 0 or ncols <= 0:
@@ -281,7 +281,9 @@ cdef Py_ssize_t _into(bytearray out, const double[:, ::1] block, Py_ssize_t star
     need = nrows * ncols * (VALUE_BYTES + 1) + VALUE_BYTES
     if len(out) < need:
         out.extend(bytes(need - len(out)))
-    buf = PyByteArray_AS_STRING(out)
+    # the buffer exported while it is written without the GIL: it cannot be resized meanwhile
+    view = out
+    buf = <char*>&view[0]
     data = &block[start, 0]
     with nogil:
         n = _format_block(buf, data, block.shape[1], nrows, cols, ncols)

@@ -1,17 +1,19 @@
 """Where a cycle of the lockstep fast path goes: microseconds per cycle, per stage, one run.
 
-For thesis4-cdob and thesis7-self-correcting-sine (1 kHz, lockstep, direct backend, CSV
-recording written) it runs the per-cycle path and the fast path alternately (``--repeat``
-times each). Times are the main thread's CPU time (``time.thread_time``: a busy shared host
-preempting the run adds nothing), each row the best over the repeats (noise only adds). The
-fast path's cycles (``Session._cycles``) are split, timed at block granularity (wrappers
-around the per-block calls, about 1 us a call next to blocks of hundreds of cycles), into:
+For thesis4-cdob and thesis7-self-correcting-sine (1 kHz, lockstep, direct backend), with the
+CSV recording written and without a recording directory (as a sweep runs its points), it runs
+the per-cycle path and the fast path alternately (``--repeat`` times each). Times are the
+main thread's CPU time (``time.thread_time``: a busy shared host preempting the run adds
+nothing), each row the best over the repeats (noise only adds). The fast path's cycles
+(``Session._cycles``) are split, timed at block granularity (wrappers around the per-block
+calls, about 1 us a call next to blocks of hundreds of cycles), into:
 
 - compiled block: ``LoopCore.run_block`` (the plant, the loop stages, the estimator) less the
   input refill it calls back into Python for;
 - input refill: ``CycleInputs`` (numpy: reference and link delays, 4096 cycles a call);
 - metrics: ``RunStats.add`` (numpy, the online run.json metrics);
-- CSV format: ``format_into`` (both files); file write: the rest of the recorder's append;
+- CSV format: ``format_into`` (both files); file write: the rest of the recorder's append
+  (without a recording: what the recorder does besides the metrics);
 - session: the rest (the block loop in Python, progress, signals).
 
 The compiled block is split further by replaying that run's own data, in the same process,
@@ -96,7 +98,7 @@ def _patched(obj, name, value):
         setattr(obj, name, old)
 
 
-def fast_run(name: str, overrides: list[str]):
+def fast_run(name: str, overrides: list[str], record: bool):
     """One timed fast-path run: (session, CPU seconds by part and in all, cycles)."""
     tm = _Timer()
     cfg = load_config(scenario_path(name), overrides)
@@ -106,7 +108,7 @@ def fast_run(name: str, overrides: list[str]):
                      tm.wrap("append", recorder_mod.Recorder.append)), \
             _patched(metrics.RunStats, "add", tm.wrap("metrics", metrics.RunStats.add)), \
             _patched(DirectDrive, "run_block", tm.wrap("block", DirectDrive.run_block)):
-        s = TimedSession(cfg, out_dir=d)
+        s = TimedSession(cfg, out_dir=d if record else None)
         s.core.source = tm.wrap("refill", s.core.source)
         res = s.run()
     if res.outcome != "completed":
@@ -115,11 +117,11 @@ def fast_run(name: str, overrides: list[str]):
     return s, tm.s, res.summary["cycles"]
 
 
-def per_cycle_run(name: str, overrides: list[str]) -> float:
+def per_cycle_run(name: str, overrides: list[str], record: bool) -> float:
     """CPU seconds per cycle of one per-cycle-path run."""
     cfg = load_config(scenario_path(name), overrides)
     with tempfile.TemporaryDirectory() as d:
-        s = PerCycleSession(cfg, out_dir=d)
+        s = PerCycleSession(cfg, out_dir=d if record else None)
         res = s.run()
     return s.cycles_cpu_s / res.summary["cycles"]
 
@@ -170,11 +172,11 @@ def main(argv=None) -> int:
         raise SystemExit("--duration: at most 32.7 s (the replays read the whole run from the "
                          "record ring)")
     us = 1e6
-    for name in SCENARIOS:
+    for name, record in ((n, r) for n in SCENARIOS for r in (True, False)):
         slow, parts, last = [], {}, None
         for _ in range(args.repeat):
-            slow.append(per_cycle_run(name, overrides))
-            last = fast_run(name, overrides)
+            slow.append(per_cycle_run(name, overrides, record))
+            last = fast_run(name, overrides, record)
             for key, v in last[1].items():
                 parts[key] = min(parts.get(key, np.inf), v)
         assert last is not None
@@ -191,14 +193,19 @@ def main(argv=None) -> int:
             ("loop stages (compiled block less the two)", block - plant - est),
             ("input refill (numpy)", refill),
             ("metrics (numpy)", parts["metrics"] / n),
-            ("CSV format", parts["csv"] / n),
-            ("file write", (parts["append"] - parts["metrics"] - parts["csv"]) / n),
         ]
+        if record:
+            rows += [("CSV format", parts["csv"] / n),
+                     ("file write", (parts["append"] - parts["metrics"] - parts["csv"]) / n)]
+        else:
+            rows += [("recorder (the kept columns, in memory)",
+                      (parts["append"] - parts["metrics"]) / n)]
         session = fast - sum(v for _, v in rows)
         rows.append(("session (the rest: Python between blocks)", session))
         shared = fast - session
         p = min(slow)
-        print(f"{name} (1 kHz, {n} cycles, CSV recording; CPU time, best of {args.repeat})")
+        what = "CSV recording" if record else "no recording"
+        print(f"{name} (1 kHz, {n} cycles, {what}; CPU time, best of {args.repeat})")
         print(table([[label, f"{v * us:.3f}", f"{100 * v / fast:.0f} %"] for label, v in rows]
                     + [["fast path", f"{fast * us:.3f}", "100 %"],
                        ["per-cycle path", f"{p * us:.3f}", ""]],

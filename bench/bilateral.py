@@ -19,12 +19,10 @@ import sys
 
 import numpy as np
 
-from _common import ROOT, scenario_path, table, verdict
+from _common import scenario_path, table, verdict
 
 from hil.bilateral import COL, load_bilateral
 from hil.bilateral_session import run_bilateral
-
-TRACE = f"link.round_trip={{kind: trace, file: {ROOT}/configs/traces/wifi-congestion.csv}}"
 
 
 def run(name: str, *sets: str) -> tuple[str, dict]:
@@ -43,7 +41,7 @@ def main() -> int:
     rows = []
     cases = [("constant 0.2 s", "bilateral5a-self-correcting-constant", ()),
              ("0.2 + 0.05 sin t s", "bilateral5b-self-correcting-sine", ()),
-             ("trace (wifi-congestion)", "bilateral5b-self-correcting-sine", (TRACE,)),
+             ("trace (wifi-congestion)", "bilateral5d-self-correcting-trace", ()),
              ("sine, environment known", "bilateral5c-self-correcting-sine-known-environment", ())]
     for label, name, extra in cases:
         o1, adaptive = run(name, *extra)

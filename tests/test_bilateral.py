@@ -130,6 +130,7 @@ def test_history_reads_past_interpolated():
     ("bilateral5a-self-correcting-constant", 0.001, 0.25, 10.0, 0.003),
     ("bilateral5b-self-correcting-sine", 0.001, 0.25, 10.0, 0.003),
     ("bilateral5c-self-correcting-sine-known-environment", 0.0003, 0.2, 8.0, 0.003),
+    ("bilateral5d-self-correcting-trace", 0.001, 0.25, 10.0, 0.003),
     ("bilateral6-position-force-smith", 0.0005, 0.25, 10.0, 0.003),
     ("bilateral6b-position-force-none", 0.003, 0.3, 50.0, 0.01),  # the contact bounces
 ])
@@ -178,6 +179,54 @@ def test_remote_force_control_holds_other_walls_and_delays(sets):
     res, m = run("bilateral8-force-self-correcting", *sets)
     assert res.outcome == "completed", res.stop_reason
     assert m["force_error_rel_peak"] < 0.05
+
+
+# every architecture with every compensation, on the scenario of its self-correcting Smith
+# (fixed Smith at the 0.2 s mean round trip): (outcome, position error rms bound [m] or None,
+# force error rms / peak bound or None)
+MATRIX_BASE = {"four_channel": "bilateral5a-self-correcting-constant",
+               "position_force": "bilateral6-position-force-smith",
+               "force": "bilateral8-force-self-correcting"}
+
+
+@pytest.mark.parametrize("arch, comp, outcome, pos_rms, force_rel", [
+    ("four_channel", "none", "completed", 0.002, 0.15),
+    ("four_channel", "cdob", "completed", 0.001, 0.25),
+    ("four_channel", "smith", "completed", 0.001, 0.25),
+    ("four_channel", "smith_adaptive", "completed", 0.001, 0.25),
+    ("position_force", "none", "completed", 0.003, 0.3),
+    ("position_force", "cdob", "completed", 0.002, 0.3),
+    ("position_force", "smith", "completed", 0.0005, 0.25),
+    ("position_force", "smith_adaptive", "completed", 0.0005, 0.25),
+    ("force", "none", "safety_stop", None, None),
+    ("force", "cdob", "completed", None, None),
+    # a fixed Smith at the mean of 0.2 + 0.05 sin t s runs away; the self-correcting one holds
+    ("force", "smith", "safety_stop", None, None),
+    ("force", "smith_adaptive", "completed", None, 0.05),
+])
+def test_every_architecture_and_compensation(arch, comp, outcome, pos_rms, force_rel):
+    res, m = run(MATRIX_BASE[arch], f"bilateral.compensation={comp}", "bilateral.smith_delay_s=0.2")
+    assert res.summary["config"]["bilateral"]["architecture"] == arch
+    assert res.outcome == outcome, res.stop_reason
+    if outcome != "completed":
+        assert "position limit" in res.stop_reason
+        return
+    assert all(math.isfinite(res.rec[-1, COL[c]]) for c in ("x_m", "x_s", "f_hat_s", "u_s"))
+    if pos_rms is not None:
+        assert m["position_error_rms_m"] < pos_rms
+    if force_rel is not None:
+        assert m["force_error_rel_peak"] < force_rel
+
+
+def test_remote_force_control_cdob_stable_but_does_not_hold_the_force():
+    """The CDOB predicts motion only: in remote force control it keeps the loop out of the
+    soft limits where no compensation runs into them, but the force it holds swings far from
+    the 5 N reference (docs/bilateral.md, bilateral 7b)."""
+    res, m = run("bilateral7b-force-cdob")
+    assert res.outcome == "completed", res.stop_reason
+    assert m["force_error_rel_peak"] > 0.2
+    _, smith = run("bilateral8-force-self-correcting")
+    assert m["force_error_rms_N"] > 100 * smith["force_error_rms_N"]
 
 
 def test_remote_force_control_needs_the_contact_model():

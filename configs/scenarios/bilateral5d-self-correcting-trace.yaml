@@ -1,0 +1,28 @@
+description: "Bilateral 5d: four-channel bilateral control, self-correcting Smith (correlation estimate of the echoed master velocity) under the bundled Wi-Fi congestion round-trip trace"
+name: bilateral5d-self-correcting-trace
+duration_s: 8.0
+sample_time_s: 0.001
+seed: 11
+drives: {master: ../drives/direct-thesis-motor.yaml, slave: ../drives/direct-thesis-motor.yaml}
+operator:
+  kind: scripted
+  approach: {t_s: 1.0, x_m: 0.005}
+  contact: {t_s: 2.0, x_m: 0.008}
+  push: {t_s: 3.0, x_m: 0.014}
+  hold: {t_s: 5.0, x_m: 0.014}
+  release: {t_s: 6.0, x_m: 0.0}
+  hand_stiffness_N_per_m: 1000.0
+  hand_damping_Ns_per_m: 20.0
+environment: {enabled: true, position_m: 0.008, stiffness_N_per_m: 5000.0, damping_Ns_per_m: 20.0, side: 1}
+bilateral:
+  architecture: four_channel
+  compensation: smith_adaptive
+  mass_kg: 0.5
+  kp: 900.0
+  kv: 60.0
+  kf: 1.0
+  delay_source: correlation
+  smith_delay_s: 0.2
+link:
+  round_trip: {kind: trace, file: ../traces/wifi-congestion.csv}
+estimator: {window_s: 0.3, max_lag_s: 0.5, min_variance: 1.0e-12}

@@ -132,6 +132,8 @@ cdef class DelayLine:
 
     def __init__(self, Py_ssize_t capacity, Py_ssize_t width, double jitter_s=0.0,
                  double loss_probability=0.0, unsigned long long seed=0):
+        if capacity < 1:
+            raise ValueError(f"DelayLine: capacity must be >= 1 packets, got {capacity}")
         self.cap = capacity
         self.width = width
         self.payload = np.zeros((capacity, width))

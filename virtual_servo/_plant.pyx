@@ -21,6 +21,11 @@ cdef class Plant:
     """
     # attributes and C methods: declared in _plant.pxd
 
+    def __cinit__(self):
+        # nothing kept yet (whatever path makes the object)
+        self._sin_arg = NAN
+        self._exp_arg = NAN
+
     def __init__(self, double ts, double mass, *, double viscous=0.0, double coulomb=0.0,
                  double coulomb_velocity=1e-4, double bias_force=0.0, double ripple_force=0.0,
                  double ripple_period=0.01, double ripple_phase=0.0, double force_limit=1e9,

@@ -18,13 +18,14 @@ import threading
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
 from drivers.protocol.drive import DriveError
 from estimator_cy import DelayShaper, LowPass, RobotSide
 from hil import bilateral as bl
+from hil._csvfmt import format_into
 from hil.clock import RealtimeClock
 from hil.loop_params import estimator_cycles
 from hil.session import (
@@ -117,10 +118,49 @@ def build_loop(loaded: bl.LoadedBilateral, drives: tuple | None = None) -> tuple
     return loop, (dm, ds)
 
 
+#: cycles between two writes of the recording while the run goes on (0.25 s at 1 kHz)
+STREAM_CYCLES = 250
+
+
+class SampleStream:
+    """``samples.csv`` written as the run goes: the header at once, then the rows recorded so
+    far every :data:`STREAM_CYCLES` cycles (formatted by :mod:`hil._csvfmt`, as the single-axis
+    recorder writes: 9 significant digits, NaN/inf as empty fields) and the rest at the end, so
+    a process killed outright loses at most the last block."""
+
+    def __init__(self, path: Path, rec: np.ndarray) -> None:
+        self.path = path
+        self.rec = rec
+        self.written = 0
+        self._cols = np.arange(rec.shape[1], dtype=np.intp)
+        self._buf = bytearray()
+        self._fh: BinaryIO | None = open(path, "wb")  # noqa: SIM115 (closed by close())
+        self._fh.write((",".join(bl.COLUMNS) + "\n").encode())
+        self._fh.flush()
+
+    def write(self, rows: int) -> None:
+        """Append rows ``written:rows`` of the recording and hand them to the OS."""
+        if rows <= self.written or self._fh is None:
+            return
+        n = format_into(self._buf, self.rec, self.written, rows, self._cols)
+        self._fh.write(memoryview(self._buf)[:n])
+        self._fh.flush()
+        self.written = rows
+
+    def close(self, rows: int) -> None:
+        if self._fh is None:
+            return
+        try:
+            self.write(rows)
+        finally:
+            self._fh.close()
+            self._fh = None
+
+
 def write_samples(path: Path, rec: np.ndarray) -> None:
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(",".join(bl.COLUMNS) + "\n")
-        np.savetxt(fh, rec, fmt="%.9g", delimiter=",")
+    """A whole bilateral recording as ``samples.csv`` (the format of :class:`SampleStream`)."""
+    stream = SampleStream(path, rec)
+    stream.close(len(rec))
 
 
 # --------------------------------------------------------------------------------------------
@@ -158,11 +198,15 @@ class _Pacer:
     notes whether this process itself stalled (a missed deadline, or woken later than half a
     period), for the watchdog."""
 
-    def __init__(self, clock: Any, ts: float) -> None:
+    def __init__(self, clock: Any, ts: float, loop: Any = None,
+                 stream: SampleStream | None = None) -> None:
         self.clock = clock
         self.host_slack = HOST_STALL_FRACTION * ts
         self.signal: int | None = None
         self.stalled = False
+        self.loop = loop
+        self.stream = stream
+        self._next_write = STREAM_CYCLES
 
     def __call__(self) -> bool:
         if self.signal is not None:
@@ -171,6 +215,9 @@ class _Pacer:
         if clock is not None:
             missed = clock.wait()
             self.stalled = missed > 0 or clock.last_lateness_s > self.host_slack
+        if self.stream is not None and self.loop.rows >= self._next_write:
+            self.stream.write(self.loop.rows)
+            self._next_write = self.loop.rows + STREAM_CYCLES
         return False
 
 
@@ -379,7 +426,15 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
     if clock is None and realtime:
         clock = RealtimeClock(ts, cfg.realtime.spin_margin_s,
                               capacity=min(cfg.cycles, LATENESS_CAPACITY))
-    pacer = _Pacer(clock, ts)
+    stream = None
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        try:
+            stream = SampleStream(Path(out_dir) / "samples.csv", loop.rec)
+        except BaseException:
+            _stop_drives(raw)  # built, not opened: their buses let go
+            raise
+    pacer = _Pacer(clock, ts, loop, stream)
     watched = {role: _Watched(raw[role], role, axis.safety.watchdog_cycles, pacer)
                for role, axis in (("master", loaded.master), ("slave", loaded.slave))}
     loop.m.drive, loop.s.drive = watched["master"], watched["slave"]
@@ -456,13 +511,15 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
             res = bl.BilateralResult(outcome, reason, loop.rows, loop.rec[:loop.rows])
         summary = _summary(loaded, loop, res.rec, outcome, reason, failed, wall, clock, arming,
                            rt_warnings, watched)
+        if stream is not None:
+            stream.close(len(res.rec))
         if out_dir is not None:
             out = Path(out_dir)
-            out.mkdir(parents=True, exist_ok=True)
-            write_samples(out / "samples.csv", res.rec)
             (out / "run.json").write_text(json.dumps(summary, indent=2, default=_json_default,
                                                      allow_nan=False) + "\n")
     finally:
+        if stream is not None:
+            stream.close(loop.rows)  # after an error in the summary: the rows so far
         for sig, h in old.items():
             signal.signal(sig, h)
     return BilateralRunResult(outcome, reason, summary, res.rec, OUTCOME_EXIT[outcome], failed)
@@ -512,7 +569,15 @@ def plot_bilateral(out_dir: str | Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     out = Path(out_dir)
-    data = np.genfromtxt(out / "samples.csv", delimiter=",", names=True)
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        # a damaged line (a process killed mid-write) is left out, with a warning
+        data = np.atleast_1d(np.genfromtxt(out / "samples.csv", delimiter=",", names=True,
+                                           invalid_raise=False))
+    for w in caught:
+        log.warning("%s: %s", out / "samples.csv", str(w.message).strip())
     t = data["t"]
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     ax[0].plot(t, data["x_h"] * 1e3, "k:", label="operator intention x_h")

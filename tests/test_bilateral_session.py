@@ -17,6 +17,7 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import hil.bilateral_session as bs
@@ -154,6 +155,24 @@ def test_completed_run_disables_and_closes_both(tmp_path):
     assert meta["outcome"] == "completed" and meta["failed_drive"] is None
     assert meta["timing"]["clock"] == "lockstep" and meta["timing"]["missed_cycles"] == 0
     assert meta["drives"] == {"master": "direct", "slave": "direct"}
+
+
+def test_recording_is_on_disk_while_the_run_goes(tmp_path):
+    """samples.csv grows as the run goes (every STREAM_CYCLES cycles): a process killed
+    outright loses at most the last block. Seen from inside the run, before sample 900."""
+    log: list = []
+    loaded = loaded_of(duration=1.0)
+    dm, ds = pair(loaded, log)
+    seen = {}
+    dm.hooks[900] = lambda: seen.setdefault("rows", rows_on_disk(tmp_path))
+    res = run_bilateral(loaded, tmp_path, drives=(dm, ds))
+    assert res.outcome == "completed"
+    assert 900 - bs.STREAM_CYCLES <= seen["rows"] <= 900
+    assert rows_on_disk(tmp_path) == 1000
+    # the streamed file is the whole recording, row for row (9 significant digits)
+    on_disk = np.genfromtxt(tmp_path / "samples.csv", delimiter=",", skip_header=1)
+    assert on_disk.shape == res.rec.shape
+    assert np.allclose(on_disk, res.rec, rtol=1e-8, atol=0, equal_nan=True)
 
 
 @pytest.mark.parametrize("role", ["master", "slave"])
@@ -647,3 +666,18 @@ def test_check_and_run_realtime_accepted(capsys, tmp_path):
     assert code == 0, err
     assert "missed cycles" in out
     assert run_json(tmp_path / "o")["timing"]["clock"] == "realtime"
+
+
+def test_hil_plot_of_a_bilateral_recording(tmp_path, capsys):
+    """`hil plot DIR` knows the bilateral header; a damaged last line (a process killed while
+    writing) is left out and the rest plotted."""
+    run_bilateral(loaded_of(duration=0.5), tmp_path)
+    (tmp_path / "bilateral.png").unlink(missing_ok=True)
+    assert main(["plot", str(tmp_path)]) == 0
+    assert (tmp_path / "bilateral.png").stat().st_size > 0
+    with open(tmp_path / "samples.csv", "ab") as fh:
+        fh.write(b"0.5,0.01,3")  # cut mid-line
+    (tmp_path / "bilateral.png").unlink()
+    assert main(["plot", str(tmp_path)]) == 0
+    assert (tmp_path / "bilateral.png").is_file()
+    assert "bilateral.png" in capsys.readouterr().out

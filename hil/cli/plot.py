@@ -26,6 +26,8 @@ def run(args) -> int:
         raise BadInput(f"{d}: not a directory")
     if not ((d / SAMPLES).is_file() or (d / PARQUET).is_file()):
         raise BadInput(f"{d}: no {SAMPLES} or {PARQUET} (not a recording directory)")
+    if _is_bilateral(d / SAMPLES):
+        return _plot_bilateral(d)
     warnings: list[str] = []
     try:
         files, truncated, rows = plot_run(d, warnings)
@@ -38,6 +40,30 @@ def run(args) -> int:
     if truncated:
         print(f"warning: {d} is a truncated recording ({rows} rows): the run did not finish "
               f"writing it")
+    for f in files:
+        print(f)
+    return 0
+
+
+def _is_bilateral(samples: Path) -> bool:
+    """Whether ``samples`` starts with the bilateral header (docs/bilateral.md)."""
+    from hil.bilateral import COLUMNS
+
+    try:
+        with open(samples, "rb") as fh:
+            first = fh.readline(4096)
+    except OSError:
+        return False
+    return first.rstrip(b"\r\n") == ",".join(COLUMNS).encode()
+
+
+def _plot_bilateral(d: Path) -> int:
+    from hil.bilateral_session import plot_bilateral
+
+    try:
+        files = plot_bilateral(d)
+    except (ValueError, OSError) as exc:  # numpy's reader: a damaged line names its number
+        raise BadInput(f"{d / 'samples.csv'}: {exc}") from None
     for f in files:
         print(f)
     return 0

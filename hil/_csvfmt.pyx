@@ -16,10 +16,11 @@ value). Magnitudes below about 1e-300 (where 10^(8 - e) overflows) take glibc's 
 rounded ``"%.8e"`` digits instead.
 
 Speed (a few ns a value): ``e`` comes from the binary exponent and a table of powers of ten,
-libm's log10 only within 1e-10 (relative) of a power of ten, where the two could disagree;
+libm's log10 only within 1e-10 (relative) of a power of ten, where the two could disagree
+(for the power itself, 1.0, 0.001, ..., its result is tabled);
 the powers ``10^(8 - e)`` from one table; the digits two at a time from a 200-byte table.
 """
-from libc.math cimport isfinite, floor, log10
+from libc.math cimport isfinite, floor, log10, INFINITY
 from libc.stdint cimport int64_t, uint64_t, uint32_t, uint16_t
 from libc.string cimport memcpy
 from libc.stdio cimport snprintf
@@ -45,6 +46,9 @@ cdef double[P_HI - P_LO] _P10
 cdef double[P_HI - P_LO] _DEC
 cdef double[P_HI - P_LO] _DEC_LO
 cdef double[P_HI - P_LO] _DEC_HI
+# floor(log10(_DEC[k])) as libm gives it (k, or one less where the double is below 10^k):
+# exact powers are common (1.0, 0.1, 0.001) and fall in no decade's interior
+cdef int[P_HI - P_LO] _DEC_E
 # "00" .. "99", and the trailing zeros of each pair (1 for 10, 20, ..; 0 otherwise but 00)
 cdef char[200] _PAIRS
 # the same pairs as 16-bit words (the two bytes in memory order)
@@ -70,6 +74,9 @@ cdef void _init_tables():
         r /= 10.0
         if n > 20:
             _P10[-n - P_LO] = r
+    for n in range(P_LO, P_HI):
+        _DEC_E[n - P_LO] = (<int>floor(log10(_DEC[n - P_LO])) if 0.0 < _DEC[n - P_LO] < INFINITY
+                            else n)
     for n in range(P_LO, P_HI - 1):
         _DEC_LO[n - P_LO] = _DEC[n - P_LO] * (1.0 + 1e-10)
         _DEC_HI[n - P_LO] = _DEC[n + 1 - P_LO] * (1.0 - 1e-10)
@@ -103,6 +110,8 @@ cdef inline int _decade(double v) noexcept nogil:
             k += 1
         if _DEC_LO[k - P_LO] <= v <= _DEC_HI[k - P_LO]:
             return k
+        if v == _DEC[k - P_LO]:
+            return _DEC_E[k - P_LO]
     return <int>floor(log10(v))
 
 

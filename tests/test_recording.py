@@ -399,7 +399,8 @@ def _format_as_written(v):
 
 def _formatter_cases(n, seed=1):
     """Doubles the formatter meets in recordings and at its edges: random bit patterns,
-    log-uniform magnitudes, near powers of ten (within ulps and within 1e-9), rounding ties
+    log-uniform magnitudes, powers of ten and their neighbours, near powers of ten (within ulps
+    and within 1e-9), rounding ties
     and carries (9.999999995), the plain/scientific bounds 1e-5 and 1e9, integers,
     milliseconds; each with its negative."""
     rng = np.random.default_rng(seed)
@@ -408,7 +409,9 @@ def _formatter_cases(n, seed=1):
                                                          rng.integers(-14, 14, n // 20))])
     bounds = np.array([1e-5, 1e9, 1e-4, 1e8, 1.0, 10.0])[:, None] * (
         1.0 + rng.uniform(-1e-8, 1e-8, (6, n // 20)))
+    exact = np.array([float(f"1e{k}") for k in range(-300, 309)])  # 1.0, 0.1, 1e-6, ...
     v = np.concatenate([
+        exact, np.nextafter(exact, 0.0), np.nextafter(exact, np.inf),
         rng.integers(0, 2 ** 64, n, dtype=np.uint64).view(np.float64),
         10.0 ** rng.uniform(-300, 308.25, n),
         10.0 ** rng.uniform(-12, 12, n),

@@ -32,6 +32,10 @@ COMP_CODES = {"none": COMP_NONE, "cdob": COMP_CDOB, "smith": COMP_SMITH,
               "smith_adaptive": COMP_SMITH_ADAPTIVE}
 
 
+# columns of a recorded row (len(hil.bilateral.COLUMNS))
+cdef Py_ssize_t REC_WIDTH = 23
+
+
 cdef inline double _fmod(double x, double v, double ke, double be, double xe,
                          double side) noexcept nogil:
     """The environment model's reaction force [N] at x [m], v [m/s] (0 without a model)."""
@@ -141,6 +145,9 @@ def run_cycles(loop, should_stop):
     cdef double[::1] d1 = np.ascontiguousarray(loop.d1, dtype=float)
     cdef double[::1] d2 = np.ascontiguousarray(loop.d2, dtype=float)
     cdef double[:, ::1] rec = loop.rec
+    if rec.shape[0] < n or rec.shape[1] < REC_WIDTH:
+        raise ValueError(f"loop.rec is {rec.shape[0]} x {rec.shape[1]}: the loop writes "
+                         f"{n} x {REC_WIDTH}")
     # what each side last received
     cdef double rxm0 = x_m0, rxm1 = 0.0, rxm2 = 0.0, rxm3 = 0.0, rxm4 = NAN
     cdef double rxs0 = loop.x_s0, rxs1 = 0.0, rxs2 = 0.0, rxs3 = 0.0, rxs4 = NAN
@@ -426,6 +433,7 @@ def run_cycles(loop, should_stop):
                 rec[k, 21] = g if g > 0.0 else 0.0
             else:
                 rec[k, 21] = 0.0
+            rec[k, 22] = rxm2
             k += 1
             if not (isfinite(u_m) and isfinite(u_s)):
                 outcome, reason = "safety_stop", "non-finite force"

@@ -55,7 +55,7 @@ BILATERAL_KEYS = ("drives", "operator", "bilateral")
 #: samples.csv header of a bilateral run (documented in docs/bilateral.md)
 COLUMNS = ("t", "x_h", "f_h", "x_m", "v_m", "x_s", "v_s", "x_m_rx", "x_s_rx", "x_s_pred",
            "f_hat_m", "f_hat_s", "f_hat_s_rx", "f_hat_s_pred", "f_env", "u_m", "u_s",
-           "rtt_true", "rtt_est", "delay_used", "ke_hat", "penetration")
+           "rtt_true", "rtt_est", "delay_used", "ke_hat", "penetration", "f_hat_m_rx")
 COL = {name: i for i, name in enumerate(COLUMNS)}
 
 # forward packet: x_m, v_m, f̂_m, u_s (force control), send time

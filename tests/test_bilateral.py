@@ -442,3 +442,24 @@ def test_a_drive_fault_stops_both_drives(tmp_path):
     assert not dm.enabled and not ds.enabled and not dm.is_open and not ds.is_open
     assert len((tmp_path / "samples.csv").read_text().splitlines()) == 1 + 300
     assert json.loads((tmp_path / "run.json").read_text())["outcome"] == "safety_stop"
+
+
+def test_forces_as_received_are_the_other_sides_delayed():
+    """f_hat_m_rx is the master's f̂_m as the slave received it (T1 late), f_hat_s_rx the
+    slave's f̂_s as the master received it (T2 late): under a constant round trip without
+    jitter or loss, each is the other column shifted by a whole number of cycles, exactly."""
+    res, _ = run("bilateral2-none-constant")
+    rec = res.rec
+    assert rec.shape[1] == len(COLUMNS)
+
+    def best_shift(sent: str, received: str) -> tuple[int, float]:
+        a, b = rec[:, COL[sent]], rec[:, COL[received]]
+        errs = [(float(np.max(np.abs(b[1000 + s:] - a[1000:len(a) - s]))), s)
+                for s in range(1, 400)]
+        err, s = min(errs)
+        return s, err
+
+    s1, e1 = best_shift("f_hat_m", "f_hat_m_rx")
+    s2, e2 = best_shift("f_hat_s", "f_hat_s_rx")
+    assert e1 == 0.0 and e2 == 0.0
+    assert s1 + s2 == pytest.approx(200, abs=2)  # the 0.2 s round trip at 1 kHz

@@ -14,9 +14,11 @@ Then the generated trace family (``hil.traces``, every kind x ``--seeds`` seeds,
 2 worker processes; see ``bench/_family.py``): per kind and over the whole family, median and
 worst seed of the shaped estimate RMSE, its ratio to the floor (RMSE of the trailing window
 mean of the true round trip), the raw estimate RMSE, the longest error above 40 ms after a route
-change, tracking RMS / oracle's. Targets (family): shaped RMSE <= 2x floor and <= 6 ms (median
-seed), <= 12 ms (worst seed); no error above 40 ms for longer than 0.5 s after a route change;
-tracking within 1.3x of the oracle on every seed; no safety stop.
+change, tracking RMS / oracle's (also with forward loss bursts left out), and the worst RMS of
+the round trip's forward-loss part, which no estimate without an echo can follow. Targets
+(family): shaped RMSE <= 2x floor and <= 6 ms (median seed), <= 12 ms (worst seed); no error
+above 40 ms for longer than 0.5 s after a route change; tracking within 1.3x of the oracle on
+every seed; no safety stop.
 
     python bench/quality.py [--json out.json] [--seeds 20] [--no-family] [--no-thesis]
                             [--set key=value ...]   (overrides for every family session)
@@ -93,12 +95,16 @@ def family(checks, out, seeds, duration_s, overrides=()) -> None:
 
         rmse, floor, raw = col("rmse_s", 1e3), col("floor_s", 1e3), col("raw_rmse_s", 1e3)
         ratio, track, ep = rmse / floor, col("tracking_ratio"), col("route_episode_s")
+        inv = col("invisible_s", 1e3)
+        # tracking ratio outside forward loss bursts (the ratio itself where a trace has none)
+        vis = np.array([x["tracking_ratio"] if x.get("tracking_ratio_visible") is None
+                        else x["tracking_ratio_visible"] for x in r])
         stops = sum(x["outcome"] != "completed" for x in r)
         rows.append([kind, len(r), f"{np.median(rmse):.2f}", f"{np.max(rmse):.2f}",
                      f"{np.median(floor):.2f}", f"{np.median(ratio):.2f}", f"{np.max(ratio):.2f}",
                      f"{np.nanmedian(raw):.2f}", f"{np.max(col('max_err_s', 1e3)):.0f}",
                      f"{np.max(ep):.3f}", f"{np.median(track):.3f}", f"{np.max(track):.3f}",
-                     stops])
+                     f"{np.max(vis):.3f}", f"{np.max(inv):.2f}", stops])
         if kind == "family":
             checks += [
                 ("family: shaped RMSE <= 2x floor (median seed)", np.median(ratio) <= 2.0),
@@ -109,7 +115,10 @@ def family(checks, out, seeds, duration_s, overrides=()) -> None:
                 ("family: no safety stop", stops == 0)]
     print(table(rows, ["kind", "runs", "rmse ms med", "worst", "floor med", "ratio med",
                        "ratio worst", "raw med", "max err ms", "route ep s", "track med",
-                       "track worst", "stops"]))
+                       "track worst", "no fwd loss", "invisible ms", "stops"]))
+    print("no fwd loss: worst tracking ratio with every forward loss burst and 1 s after it "
+          "left out; invisible ms: worst RMS of the effective round trip's forward-loss part "
+          "(no estimate without an echo sees it)")
     print(f"family: {len(jobs)} traces x 2 sessions of {duration_s:g} s in {wall:.0f} s "
           f"(2 workers)\n")
     out["family"] = res

@@ -36,6 +36,9 @@ cdef class MasterSide:
     cdef public double drift_a, dv_est
     cdef public double hp_a, hx1, hx2, hv1, hv2
     cdef public bint u_finite
+    cdef public bint hold_stale_feedback, feedback_stale
+    cdef bint fb_seen
+    cdef double x_fb_prev, v_fb_prev, y_f_fresh
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil
     cdef double step(self, double x_fb, double v_fb, double x_ref, double v_ref,
                      double delay_s) noexcept nogil
@@ -47,4 +50,5 @@ cdef class DelayShaper:
     cdef public Py_ssize_t age_window, age_head
     cdef double[::1] age_ring
     cdef public double age_sum, conf_a, initial_confidence, confidence
+    cdef public Py_ssize_t hold_after, idle
     cdef double update(self, double raw, bint accept, double age_s=*) noexcept nogil

@@ -99,11 +99,14 @@ class MasterSide:
     hx2: float
     hv1: float
     hv2: float
+    hold_stale_feedback: bool  # y_f keeps its last fresh value while the feedback is held
+    feedback_stale: bool  # this step's x_fb, v_fb were exactly the last step's (held)
     def __init__(self, kind: int, ts: float, mass_kg: float, kp: float, kv: float,
                  cdob_cutoff_rad_s: float, history_s: float, velocity_cutoff_rad_s: float = ...,
                  match_velocity_filter: bool = ..., dither_N: float = ...,
                  seed: int = ...,
-                 drift_cutoff_rad_s: float = ...) -> None: ...
+                 drift_cutoff_rad_s: float = ...,
+                 hold_stale_feedback: bool = ...) -> None: ...
     def reset(self) -> None: ...
     def model_history(self, delay_s: float) -> tuple[float, float]:
         """(x_m [m], v_m [m/s]) of the Smith model ``delay_s`` ago, interpolated."""
@@ -129,9 +132,11 @@ class DelayShaper:
     age_sum: float  # sum of the feedback ages in the window [s]
     conf_a: float  # confidence low-pass coefficient
     initial_confidence: float
+    hold_after: int  # cycles without an accepted estimate after which the target is dropped (0: never)
+    idle: int  # cycles since the last accepted estimate
     def __init__(self, initial_s: float, max_rate_s_per_s: float, ts: float, lo: float = ...,
                  hi: float = ..., age_window: int = ..., confidence_tau_s: float = ...,
-                 initial_confidence: float = ...) -> None: ...
+                 initial_confidence: float = ..., hold_after_s: float = ...) -> None: ...
     def reset(self) -> None: ...
     def py_update(self, raw: float, accept: bool = ..., age_s: float = ...) -> float: ...
     def update_many(self, raw: npt.ArrayLike, accept: npt.ArrayLike | None = ...,

@@ -125,12 +125,20 @@ cdef class MasterSide:
     The CDOB and the estimator signals u_f, y_f [N] are computed in every kind.
     The Smith model history is a ring buffer read at an arbitrary past time (linear
     interpolation between samples).
+
+    ``hold_stale_feedback`` (default True): a step whose ``x_fb`` and ``v_fb`` are exactly those
+    of the step before is held feedback (no packet arrived; a fresh measurement changes the
+    filtered velocity every cycle), not a measurement. The CDOB runs on as before, but ``y_f``,
+    the estimator's reconstruction, keeps its last fresh value instead of following the CDOB's
+    decay on a frozen velocity (which correlates with any smooth ``u_f`` and gave false peaks
+    at short lags after backward loss bursts); ``feedback_stale`` says which steps were held.
     """
 
     def __init__(self, int kind, double ts, double mass_kg, double kp, double kv,
                  double cdob_cutoff_rad_s, double history_s, double velocity_cutoff_rad_s=1000.0,
                  bint match_velocity_filter=True, double dither_N=0.0,
-                 unsigned long long seed=0, double drift_cutoff_rad_s=0.0):
+                 unsigned long long seed=0, double drift_cutoff_rad_s=0.0,
+                 bint hold_stale_feedback=True):
         if not KIND_NONE <= kind <= KIND_CDOB_TV:
             raise ValueError(f"kind must be 0..4, got {kind}")
         self.kind = kind
@@ -144,6 +152,7 @@ cdef class MasterSide:
         self.ac = lpf_coefficient(cdob_cutoff_rad_s, ts)
         self.av = lpf_coefficient(velocity_cutoff_rad_s, ts)
         self.dither_std = dither_N
+        self.hold_stale_feedback = hold_stale_feedback
         self.drift_a = lpf_coefficient(drift_cutoff_rad_s, ts) if drift_cutoff_rad_s > 0 else 0.0
         self.hp_a = lpf_coefficient(drift_cutoff_rad_s if drift_cutoff_rad_s > 0
                                     else CDOB_TV_CUTOFF_RAD_S, ts)
@@ -178,6 +187,9 @@ cdef class MasterSide:
         self.dither = 0.0
         self.dv_est = 0.0
         self.hx1 = self.hx2 = self.hv1 = self.hv2 = 0.0
+        self.feedback_stale = False
+        self.fb_seen = False
+        self.x_fb_prev = self.v_fb_prev = self.y_f_fresh = 0.0
 
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil:
         """Model position (or velocity) ``delay_samples`` samples ago, interpolated."""
@@ -223,6 +235,16 @@ cdef class MasterSide:
         # chain the feedback went through (half-sample difference quotient, velocity filter).
         self.ufp += self.ac * (up - self.ufp)
         self.y_f = self.ufp - d
+        # held feedback is not a measurement: y_f keeps its last fresh value
+        self.feedback_stale = self.fb_seen and x_fb == self.x_fb_prev and v_fb == self.v_fb_prev
+        self.fb_seen = True
+        self.x_fb_prev = x_fb
+        self.v_fb_prev = v_fb
+        if self.hold_stale_feedback:
+            if self.feedback_stale:
+                self.y_f = self.y_f_fresh
+            else:
+                self.y_f_fresh = self.y_f
         if self.match_velocity_filter:
             um_in = 0.5 * (up + self.u_prev2)
             self.um += self.av * (um_in - self.um)
@@ -312,6 +334,11 @@ cdef class DelayShaper:
     2. When accept and raw is finite, raw (clamped to [lo, hi]) becomes the target; otherwise the
        last target is held. ``value`` moves toward the target by at most ``max_rate_s_per_s * ts``
        per step; the output is ``value`` plus the current age.
+    3. ``hold_after_s`` > 0 (default 0.02 s): after more than that long without an accepted
+       estimate the target is dropped (set to ``value``): the shaper moves only while its target
+       is being confirmed. A false peak accepted for a few cycles and then rejected no longer
+       drags the delay toward it at the full rate for as long as the rejection lasts (a real
+       change goes on being accepted). 0: the last target is pursued indefinitely.
 
     ``confidence`` [0, 1]: the share of recent cycles with an accepted estimate, an exponential
     average with time constant ``confidence_tau_s`` (1 after a long run of accepted estimates,
@@ -321,7 +348,7 @@ cdef class DelayShaper:
 
     def __init__(self, double initial_s, double max_rate_s_per_s, double ts, double lo=0.0,
                  double hi=1e9, Py_ssize_t age_window=0, double confidence_tau_s=0.2,
-                 double initial_confidence=1.0):
+                 double initial_confidence=1.0, double hold_after_s=0.02):
         self.value = initial_s
         self.target = initial_s
         self.output = initial_s
@@ -333,10 +360,12 @@ cdef class DelayShaper:
         self.age_ring = np.zeros(max(age_window, 1))
         self.conf_a = ts / confidence_tau_s if confidence_tau_s > ts else 1.0
         self.initial_confidence = initial_confidence
+        self.hold_after = <Py_ssize_t>(hold_after_s / ts + 0.5) if hold_after_s > 0 else 0
         self.reset()
 
     def reset(self):
         """Forget the ages and the confidence (value and target are kept)."""
+        self.idle = 0
         self.age_head = 0
         self.age_sum = 0.0
         self.age_ring[:] = 0.0
@@ -362,6 +391,12 @@ cdef class DelayShaper:
                 raw = self.hi
             self.target = raw
         self.confidence += self.conf_a * ((1.0 if ok else 0.0) - self.confidence)
+        if ok:
+            self.idle = 0
+        else:
+            self.idle += 1
+            if self.hold_after > 0 and self.idle > self.hold_after:
+                self.target = self.value
         step = self.target - self.value
         if step > self.max_step:
             step = self.max_step

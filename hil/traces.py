@@ -167,8 +167,14 @@ def apply_loss(t: np.ndarray, delay: np.ndarray, bursts: list) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ the family
 
-def generate(kind: str, seed: int, duration_s: float = 30.0, dt: float = DT_S) -> Trace:
-    """The trace of ``kind`` (one of :data:`KINDS`) for ``seed``; deterministic in both."""
+def generate(kind: str, seed: int, duration_s: float = 30.0, dt: float = DT_S, *,
+             forward_loss: bool = True) -> Trace:
+    """The trace of ``kind`` (one of :data:`KINDS`) for ``seed``; deterministic in both.
+
+    ``forward_loss=False``: the same trace without its forward loss bursts (everything else,
+    the backward bursts and ``events`` included, unchanged): the difference of the two effective
+    round trips is the part that a master without an echo cannot see (bench/_family.py).
+    """
     if kind not in KINDS:
         raise ValueError(f"unknown trace kind {kind!r} (one of {', '.join(KINDS)})")
     rng = np.random.default_rng([KINDS.index(kind), int(seed), 13])
@@ -230,7 +236,8 @@ def generate(kind: str, seed: int, duration_s: float = 30.0, dt: float = DT_S) -
         rate = rng.uniform(0.2, 0.5) if kind == "loss" else rng.uniform(0.1, 0.3)
         bf, bb = loss_bursts(rng, t, rate / 2), loss_bursts(rng, t, rate / 2)
         events["loss_forward"], events["loss_backward"] = bf, bb
-        fwd = apply_loss(t, fwd, bf)
+        if forward_loss:
+            fwd = apply_loss(t, fwd, bf)
         bwd = apply_loss(t, bwd, bb)
     return Trace(t, fwd, bwd, kind, int(seed), events)
 

@@ -454,6 +454,87 @@ def test_shaper_confidence_falls_without_estimates_and_recovers():
     assert 0.5 < sh.confidence < 0.7          # 1 - exp(-1) after one time constant
 
 
+def _shaper_reference(raw, accept, initial, rate, ts, hold_after):
+    """Plain-Python DelayShaper without ages: target from accepted finite raws, dropped (set to
+    the value) after more than ``hold_after`` cycles without one, value rate-limited."""
+    value = target = initial
+    idle = 0
+    out = []
+    step_max = rate * ts
+    for r, a in zip(raw, accept):
+        ok = bool(a) and math.isfinite(r)
+        if ok:
+            target, idle = r, 0
+        else:
+            idle += 1
+            if hold_after > 0 and idle > hold_after:
+                target = value
+        value += min(step_max, max(-step_max, target - value))
+        out.append(value)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("hold_s", [0.0, 0.005, 0.02])
+def test_shaper_hold_matches_the_python_reference(hold_s):
+    from estimator_cy import DelayShaper
+
+    rng = np.random.default_rng(11)
+    n = 3000
+    raw = 0.2 + 0.08 * rng.standard_normal(n).cumsum() / np.sqrt(n)
+    raw[rng.random(n) < 0.05] = np.nan
+    accept = (rng.random(n) < 0.3).repeat(1)            # long runs of rejections ...
+    accept[::7] = True                                   # ... broken now and then
+    accept[rng.random(n) < 0.2] = False
+    sh = DelayShaper(0.2, 0.5, 0.001, hold_after_s=hold_s)
+    out = sh.update_many(raw, accept.astype(np.uint8))
+    ref = _shaper_reference(raw, accept, 0.2, 0.5, 0.001, int(hold_s / 0.001 + 0.5))
+    assert sh.hold_after == int(hold_s / 0.001 + 0.5)
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-15)
+
+
+def test_shaper_stops_pursuing_a_target_that_is_no_longer_accepted():
+    from estimator_cy import DelayShaper
+
+    # a false peak 150 ms off, accepted for 3 cycles, then 300 cycles of rejections
+    raw = np.r_[np.full(3, 0.05), np.full(300, np.nan)]
+    acc = np.r_[np.ones(3), np.zeros(300)].astype(np.uint8)
+    held = DelayShaper(0.2, 0.5, 0.001, hold_after_s=0.02).update_many(raw, acc)
+    old = DelayShaper(0.2, 0.5, 0.001, hold_after_s=0.0).update_many(raw, acc)
+    # moves for the 3 accepted cycles and the 20 of the hold, then stays: 23 x 0.5 ms
+    assert held[-1] == pytest.approx(0.2 - 23 * 0.0005, abs=1e-12)
+    assert np.all(held[23:] == held[-1])
+    # without the hold it slews on toward the rejected target for the whole 0.3 s
+    assert old[-1] == pytest.approx(0.05, abs=1e-12)
+
+
+def test_master_side_holds_the_reconstruction_while_the_feedback_is_held():
+    from estimator_cy._control import KIND_SMITH_ADAPTIVE, MasterSide
+
+    def run(hold, fb):
+        m = MasterSide(KIND_SMITH_ADAPTIVE, 0.001, 0.5, 900.0, 60.0, 100.0, 1.0,
+                       dither_N=0.05, seed=3, hold_stale_feedback=hold)
+        y, stale = [], []
+        for k, (x, v) in enumerate(fb):
+            m.py_step(x, v, 0.01 * math.sin(k * 0.003), 0.0, 0.2)
+            y.append(m.y_f)
+            stale.append(m.feedback_stale)
+        return np.array(y), np.array(stale)
+
+    rng = np.random.default_rng(2)
+    fb = [(1e-6 * k, 1e-3 * rng.standard_normal()) for k in range(300)]
+    for k in range(120, 180):                            # 60 cycles without a packet
+        fb[k] = fb[119]
+    y_hold, stale = run(True, fb)
+    y_free, stale_free = run(False, fb)
+    assert np.array_equal(stale, stale_free)
+    assert not stale[:120].any() and stale[120:180].all() and not stale[180:].any()
+    # fresh steps: identical; held steps: y_f keeps its last fresh value
+    assert np.array_equal(y_hold[:120], y_free[:120])
+    assert np.all(y_hold[120:180] == y_hold[119])
+    assert np.ptp(y_free[120:180]) > 0                   # the CDOB's own y_f moves on
+    assert y_hold[180] == y_free[180]                    # the CDOB itself was never held
+
+
 # ---------------------------------------------------------------------------- in the loop
 
 def test_self_correcting_smith_recovers_from_a_route_change_within_the_bound(tmp_path):

@@ -85,6 +85,19 @@ def test_loss_bursts_in_the_loss_kind():
         assert 0.019 <= t1 - t0 <= 0.201
 
 
+@pytest.mark.parametrize("kind", ["loss", "internet"])
+def test_without_forward_loss_only_the_forward_bursts_differ(kind):
+    for seed in range(5):
+        a = generate(kind, seed, 20.0)
+        b = generate(kind, seed, 20.0, forward_loss=False)
+        assert np.array_equal(a.backward, b.backward) and a.events == b.events
+        inside = np.zeros(a.t.size, dtype=bool)
+        for t0, t1 in a.events["loss_forward"]:
+            inside[int(round(t0 / 0.001)):int(round(t1 / 0.001))] = True
+        assert np.array_equal(a.forward[~inside], b.forward[~inside])
+        assert np.all(a.forward[inside] > b.forward[inside])   # held until after the burst
+
+
 def test_written_trace_reads_back_as_a_link_trace(tmp_path):
     tr = generate("internet", 0, 5.0)
     table = read_trace(str(tr.write_csv(tmp_path / "x.csv")))

@@ -58,25 +58,23 @@ def main() -> int:
                        "target <= 1.3"]))
     print()
     rows = []
-    o_none, none = run("bilateral2-none-constant")
-    o_comp, comp = run("bilateral5a-self-correcting-constant")
-    r = ratio(none["force_error_rms_N"], comp["force_error_rms_N"])
-    ok = o_comp == "completed" and (o_none != "completed" or r >= 3.0)
-    ok_all &= ok
-    rows.append(["4-channel, 0.2 s", o_none, f"{r:.2f}", verdict(ok)])
-    o_pn, pn = run("bilateral6b-position-force-none")
-    o_pc, pc = run("bilateral6-position-force-smith")
-    r = ratio(pn["force_error_rms_N"], pc["force_error_rms_N"])
-    ok = o_pc == "completed" and (o_pn != "completed" or r >= 3.0)
-    ok_all &= ok
-    rows.append(["position-force, 0.2 s", o_pn, f"{r:.2f}", verdict(ok)])
-    o_fn, fn = run("bilateral7-force-none")
-    o_fc, fc = run("bilateral8-force-self-correcting")
-    r = ratio(fn["force_error_rms_N"], fc["force_error_rms_N"])
-    ok = o_fc == "completed" and (o_fn != "completed" or r >= 3.0)
-    ok_all &= ok
-    rows.append(["remote force, 0.2 + 0.05 sin t s", o_fn,
-                 "unstable" if o_fn != "completed" else f"{r:.2f}", verdict(ok)])
+    metrics = {}
+    for label, uncompensated, compensated in (
+            ("4-channel, 0.2 s", "bilateral2-none-constant",
+             "bilateral5a-self-correcting-constant"),
+            ("position-force, 0.2 s", "bilateral6b-position-force-none",
+             "bilateral6-position-force-smith"),
+            ("remote force, 0.2 + 0.05 sin t s", "bilateral7-force-none",
+             "bilateral8-force-self-correcting")):
+        o_none, none = metrics[uncompensated] = run(uncompensated)
+        o_comp, comp = metrics[compensated] = run(compensated)
+        r = ratio(none["force_error_rms_N"], comp["force_error_rms_N"])
+        ok = o_comp == "completed" and (o_none != "completed" or r >= 3.0)
+        ok_all &= ok
+        rows.append([label, o_none, "unstable" if o_none != "completed" else f"{r:.2f}",
+                     verdict(ok)])
+    none = metrics["bilateral2-none-constant"][1]
+    o_fc, fc = metrics["bilateral8-force-self-correcting"]
     print("no compensation vs self-correcting Smith at the same gains (stiff contact)")
     print(table(rows, ["case", "uncompensated outcome", "force err ratio", "target >= 3 or unstable"]))
     # why the four-channel row cannot pass: with the environment model right the slave

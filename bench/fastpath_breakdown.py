@@ -37,6 +37,7 @@ import time
 from contextlib import contextmanager
 
 import numpy as np
+from fastpath import FastSession, PerCycleSession, run_once
 
 from _common import scenario_path, table
 
@@ -50,26 +51,6 @@ from virtual_servo.plant import plant_from_config
 
 SCENARIOS = ("thesis4-cdob", "thesis7-self-correcting-sine")
 _C = {name: i for i, name in enumerate(ALL_COLUMNS)}
-
-
-class TimedSession(Session):
-    """A session whose cycles' CPU time [s] is kept in ``cycles_cpu_s``."""
-
-    cycles_cpu_s = 0.0
-
-    def _cycles(self, clock, bar):
-        t0 = time.thread_time()
-        try:
-            return super()._cycles(clock, bar)
-        finally:
-            self.cycles_cpu_s = time.thread_time() - t0
-
-
-class PerCycleSession(TimedSession):
-    """The same session without the fast path."""
-
-    def _block_cycles(self) -> bool:
-        return False
 
 
 class _Timer:
@@ -108,7 +89,7 @@ def fast_run(name: str, overrides: list[str], record: bool):
                      tm.wrap("append", recorder_mod.Recorder.append)), \
             _patched(metrics.RunStats, "add", tm.wrap("metrics", metrics.RunStats.add)), \
             _patched(DirectDrive, "run_block", tm.wrap("block", DirectDrive.run_block)):
-        s = TimedSession(cfg, out_dir=d if record else None)
+        s = FastSession(cfg, out_dir=d if record else None)
         s.core.source = tm.wrap("refill", s.core.source)
         res = s.run()
     if res.outcome != "completed":
@@ -119,11 +100,7 @@ def fast_run(name: str, overrides: list[str], record: bool):
 
 def per_cycle_run(name: str, overrides: list[str], record: bool) -> float:
     """CPU seconds per cycle of one per-cycle-path run."""
-    cfg = load_config(scenario_path(name), overrides)
-    with tempfile.TemporaryDirectory() as d:
-        s = PerCycleSession(cfg, out_dir=d if record else None)
-        res = s.run()
-    return s.cycles_cpu_s / res.summary["cycles"]
+    return run_once(PerCycleSession, name, overrides, record)[1] * 1e-6
 
 
 def replay_plant(s: Session, n: int, repeat: int) -> float:

@@ -30,6 +30,7 @@ from drivers.protocol.can_bus import (
     connection_closed,
     describe_error,
     open_bus,
+    recv_before,
     send_batch,
 )
 from drivers.protocol.cia402 import Cw
@@ -343,12 +344,7 @@ class CanopenDrive(Cia402Drive):
             if self.can_log:
                 self._logger = can.Logger(self.can_log)
             self._network = _Network(self._bus, self._log_frame, self._bus_error)
-            od = self.eds or canopen.ObjectDictionary()
-            self._node = canopen.RemoteNode(self.node_id, od)
-            self._network.add_node(self._node)
-            self._node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
-            self._ensure_sdo()
-            self._configure()
+            self._add_node()
         except BaseException:
             self._close()  # a mapping already written is put back (drive.restore_pdo)
             raise
@@ -365,15 +361,20 @@ class CanopenDrive(Cia402Drive):
             self._bus, self._network = shared.acquire(
                 self, lambda bus: _Network(bus, shared.log_frame, shared.bus_error))
             self._batch = batches_writes(self._bus)
-            od = self.eds or canopen.ObjectDictionary()
-            self._node = canopen.RemoteNode(self.node_id, od)
-            self._network.add_node(self._node)
-            self._node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
-            self._ensure_sdo()
-            self._configure()
+            self._add_node()
         except BaseException:
             self._close()
             raise
+
+    def _add_node(self) -> None:
+        """This drive's RemoteNode on the Network (its object dictionary: the EDS, or none),
+        reached by SDO, then configured."""
+        od = self.eds or canopen.ObjectDictionary()
+        self._node = canopen.RemoteNode(self.node_id, od)
+        self._network.add_node(self._node)
+        self._node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
+        self._ensure_sdo()
+        self._configure()
 
     def _identify(self) -> None:
         """Device type (402), identity, NMT pre-operational, the ``drive.sdo`` writes."""
@@ -555,10 +556,7 @@ class CanopenDrive(Cia402Drive):
         got = 0
         deadline = time.monotonic() + self.feedback_timeout_s
         while got != self._all_bits:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                break
-            msg = bus.recv(remaining)
+            msg = recv_before(bus, deadline)
             if msg is None:
                 break
             dec = decoders.get(msg.arbitration_id)

@@ -44,6 +44,7 @@ from drivers.protocol.can_bus import (
     bus_description,
     describe_error,
     open_bus,
+    recv_before,
     send_batch,
 )
 from drivers.protocol.drive import DriveBusError, DriveError
@@ -319,14 +320,9 @@ class SharedCanopenBus:
             owners = self._owners(parts)
             deadline = time.monotonic() + max(d.feedback_timeout_s for d in parts)
             while waiting:
-                msg = bus.recv(0.0)  # queued already (in-process), else wait for it
+                msg = recv_before(bus, deadline)
                 if msg is None:
-                    remaining = deadline - time.monotonic()
-                    if remaining <= 0:
-                        break
-                    msg = bus.recv(remaining)
-                    if msg is None:
-                        break
+                    break
                 hit = owners.get(msg.arbitration_id)
                 if hit is None or msg.is_remote_frame or msg.is_error_frame:
                     self._route_other(msg, late=False, trigger=trigger)

@@ -67,6 +67,17 @@ cdef inline Py_ssize_t _ring(Py_ssize_t i, Py_ssize_t n) noexcept nogil:
     return i + n if i < 0 else i
 
 
+cdef inline double _history_slots(double delay, double ts, Py_ssize_t head, Py_ssize_t hn,
+                                  Py_ssize_t* ia, Py_ssize_t* ib) noexcept nogil:
+    """The two ring slots around ``delay`` [s] back from ``head`` (``ia`` the newer, ``ib`` the
+    older) and the weight of the older one, for a linear interpolation (as ``History.at``)."""
+    cdef double hd = _lag_samples(delay, ts, hn)
+    cdef Py_ssize_t i = <Py_ssize_t>hd
+    ia[0] = _ring(head - i, hn)
+    ib[0] = _ring(head - i - 1, hn)
+    return hd - i
+
+
 def run_cycles(loop, should_stop):
     """Run ``loop`` (a :class:`hil.bilateral.BilateralLoop`) to its end or a stop; returns
     ``(outcome, stop_reason, rows)`` with the rows written into ``loop.rec``."""
@@ -131,7 +142,7 @@ def run_cycles(loop, should_stop):
     cdef double[::1] hv = np.ascontiguousarray(hist.v, dtype=float)
     cdef double[::1] hf = np.ascontiguousarray(hist.f, dtype=float)
     cdef Py_ssize_t hn = hist.n, head = hist.head, ia, ib
-    cdef double hd, frac, xh, vh, xn, vn
+    cdef double frac, xh, vh, xn, vn
     # the link
     fwd, bwd = loop.fwd, loop.bwd
     fwd_push, fwd_receive = fwd.py_push, fwd.py_receive
@@ -301,11 +312,7 @@ def run_cycles(loop, should_stop):
             if smith:
                 xn = hx[head]
                 vn = hv[head]
-                hd = _lag_samples(delay, ts, hn)
-                i = <Py_ssize_t>hd
-                frac = hd - i
-                ia = _ring(head - i, hn)
-                ib = _ring(head - i - 1, hn)
+                frac = _history_slots(delay, ts, head, hn, &ia, &ib)
                 xh = hx[ia] + frac * (hx[ib] - hx[ia])
                 vh = hv[ia] + frac * (hv[ib] - hv[ia])
                 xp = x_r + xn - xh
@@ -357,11 +364,7 @@ def run_cycles(loop, should_stop):
                 x_mod += ts * v_mod
                 if smith and mcorr > 0:
                     # the model T̂ ago should be the slave as received now
-                    hd = _lag_samples(delay, ts, hn)
-                    i = <Py_ssize_t>hd
-                    frac = hd - i
-                    ia = _ring(head - i, hn)
-                    ib = _ring(head - i - 1, hn)
+                    frac = _history_slots(delay, ts, head, hn, &ia, &ib)
                     xh = hx[ia] + frac * (hx[ib] - hx[ia])
                     vh = hv[ia] + frac * (hv[ib] - hv[ia])
                     g = mcorr * ts

@@ -38,6 +38,7 @@ from hil.session import (
     make_estimator,
     open_drive,
     package_versions,
+    prepare_realtime,
 )
 
 log = logging.getLogger("hil.bilateral_session")
@@ -363,21 +364,8 @@ def _arm(loaded: bl.LoadedBilateral, drives: dict, check_signal) -> dict:
 def _prepare_realtime(loaded: bl.LoadedBilateral, drives: dict) -> list[str]:
     """Scheduling settings, each drive's feedback wait capped at 40 % of the period (the two
     exchanges of a cycle within 80 %), the collector off; warnings for run.json."""
-    from hil.rtsched import apply_realtime_settings
-
-    rt, ts = loaded.cfg.realtime, loaded.cfg.sample_time_s
-    warnings = apply_realtime_settings(rt.priority, rt.cpu, rt.lock_memory)
-    limit = IN_TIME_FRACTION * ts / 2
-    for role in ROLES:
-        d = drives[role]
-        if d.feedback_timeout_s > limit:
-            warnings.append(f"drives.{role}: drive.feedback_timeout_s {d.feedback_timeout_s:g} s "
-                            f"capped at {limit:g} s (40 % of the cycle, two drives) in real time")
-            log.warning(warnings[-1])
-            d.feedback_timeout_s = limit
-    gc.collect()
-    gc.disable()
-    return warnings
+    return prepare_realtime(loaded.cfg.realtime, loaded.cfg.sample_time_s,
+                            {role: drives[role] for role in ROLES})
 
 
 def _ramp_down(watched: dict, clock: Any) -> None:

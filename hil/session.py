@@ -136,6 +136,31 @@ def open_drive(cfg: RunConfig, **kwargs) -> Drive:
     return drive
 
 
+def prepare_realtime(rt: Any, ts: float, drives: Mapping[str, Drive]) -> list[str]:
+    """Before arming: the scheduling settings of ``rt`` (the realtime section), each drive's
+    feedback wait capped so that the drives' exchanges together fit within 80 % of the period
+    ``ts`` [s] (a lockstep-sized wait would stretch a cycle with a lost frame), and the
+    collector run once, then kept off until the run ends (a collection in the middle of the
+    loop costs milliseconds). ``drives`` by role ("" for the single drive); the warnings are
+    run.json's."""
+    from hil.rtsched import apply_realtime_settings
+
+    warnings = apply_realtime_settings(rt.priority, rt.cpu, rt.lock_memory)
+    limit = IN_TIME_FRACTION * ts / len(drives)
+    share = "80 % of the cycle" if len(drives) == 1 else \
+        f"{100 * IN_TIME_FRACTION / len(drives):.0f} % of the cycle, {len(drives)} drives"
+    for role, drive in drives.items():
+        if drive.feedback_timeout_s > limit:
+            where = f"drives.{role}: " if role else ""
+            warnings.append(f"{where}drive.feedback_timeout_s {drive.feedback_timeout_s:g} s "
+                            f"capped at {limit:g} s ({share}) in real time")
+            log.warning(warnings[-1])
+            drive.feedback_timeout_s = limit
+    gc.collect()
+    gc.disable()
+    return warnings
+
+
 class Session:
     """One run of the loop against one drive."""
 
@@ -314,23 +339,7 @@ class Session:
 
     def _prepare_realtime(self) -> list[str]:
         """Scheduling settings, the feedback-timeout cap and the collector, before arming."""
-        from hil.rtsched import apply_realtime_settings
-
-        cfg, drive, ts = self.cfg, self.drive, self.cfg.sample_time_s
-        warnings = apply_realtime_settings(cfg.realtime.priority, cfg.realtime.cpu,
-                                           cfg.realtime.lock_memory)
-        limit = IN_TIME_FRACTION * ts
-        if drive.feedback_timeout_s > limit:
-            # a lockstep-sized wait would stretch a cycle with a lost frame
-            warnings.append(f"drive.feedback_timeout_s {drive.feedback_timeout_s:g} s "
-                            f"capped at {limit:g} s (80 % of the cycle) in real time")
-            log.warning(warnings[-1])
-            drive.feedback_timeout_s = limit
-        # a collection in the middle of the loop costs milliseconds: collect now, then keep
-        # the collector off until the run ends
-        gc.collect()
-        gc.disable()
-        return warnings
+        return prepare_realtime(self.cfg.realtime, self.cfg.sample_time_s, {"": self.drive})
 
     def _arm(self) -> dict:
         """Arming: cycle the enabled drive without control (zero force, or the identified idle

@@ -30,7 +30,7 @@ from hil.bilateral import COL, load_bilateral
 from hil.bilateral_session import open_axes, run_bilateral
 from hil.cli.main import main
 from hil.scenarios import scenario_dir
-from virtual_servo.testing import ROOT, servo_process
+from virtual_servo.testing import ROOT, servo_process, state_by_sdo
 
 SCENARIO = "bilateral1-no-delay"
 INPROC = ("../drives/virtual-servo-inprocess-master.yaml",
@@ -141,7 +141,7 @@ def test_two_nodes_over_the_hub_from_one_servo_process(tmp_path):
         loaded = on_port(load("duration_s=3.0", drives=hub_drives()), servo.hub_port)
         dm, ds = open_axes(loaded)
         res = run_bilateral(loaded, tmp_path, drives=(dm, ds))
-        states = {n: _state_by_sdo(servo.hub_port, n) for n in (5, 6)}
+        states = {n: state_by_sdo(servo.hub_port, n) for n in (5, 6)}
     direct = run_bilateral(load("duration_s=3.0", drives=None))
     assert_matches_direct(res, direct)
     assert dm.stats["missed"] == ds.stats["missed"] == 0
@@ -155,23 +155,6 @@ def wait_for_line(servo, text: str, timeout: float = 30.0) -> None:
     while text not in servo.output:
         assert time.monotonic() < deadline, servo.output
         time.sleep(0.01)
-
-
-def _state_by_sdo(port: int, node_id: int) -> State | None:
-    """A node's CiA 402 state read through the hub with canopen's own master classes."""
-    import canopen
-
-    from drivers.protocol.cia402 import state_from_statusword
-
-    net = canopen.Network()
-    net.connect(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
-    try:
-        node = net.add_node(node_id, canopen.objectdictionary.ObjectDictionary())
-        node.sdo.RESPONSE_TIMEOUT = 2.0
-        raw = node.sdo.upload(0x6041, 0)
-        return state_from_statusword(int.from_bytes(raw[:2], "little"))
-    finally:
-        net.disconnect()
 
 
 # --------------------------------------------------------------------------------------------

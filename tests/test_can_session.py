@@ -20,7 +20,7 @@ from hil.config import load_config
 from hil.recorder import read_samples
 from hil.scenarios import resolve
 from hil.session import Session
-from virtual_servo.testing import servo_process
+from virtual_servo.testing import servo_process, state_by_sdo
 
 DEAD_BAND_M = 2 * 0.01 / (0.5 * 900.0) + 2e-6
 KILL_AFTER_CYCLES = 200
@@ -139,23 +139,6 @@ def test_garbage_on_the_hub_does_not_disturb_a_session(tmp_path):
     assert res.outcome == "completed", res.stop_reason
 
 
-def _servo_state_by_sdo(port, node_id=5):
-    """Read the servo's statusword through the hub with canopen's own master classes."""
-    import canopen
-
-    from drivers.protocol.cia402 import state_from_statusword
-
-    net = canopen.Network()
-    net.connect(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
-    try:
-        node = net.add_node(node_id, canopen.objectdictionary.ObjectDictionary())
-        node.sdo.RESPONSE_TIMEOUT = 1.0
-        raw = node.sdo.upload(0x6041, 0)
-        return state_from_statusword(int.from_bytes(raw[:2], "little"))
-    finally:
-        net.disconnect()
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_during_realtime_run_against_servo_process_disables_the_drive(tmp_path, sig):
@@ -188,7 +171,7 @@ def test_signal_during_realtime_run_against_servo_process_disables_the_drive(tmp
         time.sleep(0.5)
         proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=20)
-        state = _servo_state_by_sdo(port)
+        state = state_by_sdo(port)
     assert proc.returncode == 130, stderr
     meta = json.loads((out / "run.json").read_text())
     assert meta["outcome"] == "interrupted"

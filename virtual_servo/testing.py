@@ -90,3 +90,22 @@ def servo_process(drive_yaml, *args: str, hub: bool = False, timeout: float = 20
         if drain is not None:
             drain.join(5)
         proc.stdout.close()
+
+
+def state_by_sdo(port: int, node_id: int = 5, timeout_s: float = 2.0):
+    """A servo node's CiA 402 state (``drivers.protocol.cia402.State``, None if the statusword
+    maps to none), its statusword read by SDO through the hub on 127.0.0.1:``port`` with
+    canopen's own master classes; ``timeout_s`` the SDO response timeout [s]."""
+    import canopen
+
+    from drivers.protocol.cia402 import state_from_statusword
+
+    net = canopen.Network()
+    net.connect(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+    try:
+        node = net.add_node(node_id, canopen.objectdictionary.ObjectDictionary())
+        node.sdo.RESPONSE_TIMEOUT = timeout_s
+        raw = node.sdo.upload(0x6041, 0)
+        return state_from_statusword(int.from_bytes(raw[:2], "little"))
+    finally:
+        net.disconnect()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import time
 from collections.abc import Iterable
 
 import can
@@ -98,6 +99,17 @@ def describe_error(exc: BaseException) -> str:
     return f"{type(root).__name__}: {first}" if first else type(root).__name__
 
 
+def recv_before(bus: can.BusABC, deadline: float) -> can.Message | None:
+    """The next frame ``bus`` has: one already queued at once, else one arriving before
+    ``deadline`` (``time.monotonic()`` [s]); None when none came in time."""
+    msg = bus.recv(0.0)
+    if msg is None:
+        remaining = deadline - time.monotonic()
+        if remaining > 0:
+            msg = bus.recv(remaining)
+    return msg
+
+
 class _SocketcandLogFilter(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         msg = record.msg
@@ -123,4 +135,4 @@ def tame_socketcand_log() -> None:
 
 
 __all__ = ["TRANSPORT_ERRORS", "batches_writes", "bus_description", "connection_closed",
-           "describe_error", "open_bus", "send_batch", "tame_socketcand_log"]
+           "describe_error", "open_bus", "recv_before", "send_batch", "tame_socketcand_log"]

@@ -16,7 +16,7 @@ cdef class DelayEstimator:
     cdef readonly Py_ssize_t ambiguity_min_separation, recompute_every
     cdef readonly double min_variance, min_peak, ambiguity
     cdef readonly Py_ssize_t track_radius, track_switch
-    cdef readonly double track_margin, track_min_peak
+    cdef readonly double track_margin, track_min_peak, track_ratio
     cdef Py_ssize_t _trk, _far, _far_at, _idle, _expire
     cdef Py_ssize_t L, NU, NY, M, nblk
     cdef double* ubuf

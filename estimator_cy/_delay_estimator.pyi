@@ -52,6 +52,9 @@ class DelayEstimator:
     @property
     def track_switch(self) -> int:
         """Peak tracking: evaluations a far peak must win in a row before it takes over."""
+    @property
+    def track_ratio(self) -> float:
+        """Peak tracking: the track collapses when 1 - r_max is under this times its 1 - r."""
 
     def __init__(
         self,
@@ -69,6 +72,7 @@ class DelayEstimator:
         track_margin: float = 0.1,
         track_min_peak: float = 0.4,
         track_switch: int = 1,
+        track_ratio: float = 0.5,
     ) -> None:
         """Raise ``ValueError`` naming the argument when one is out of range. ``track_*``: peak
         tracking near the last accepted lag (radius in lags, 0 = off; switch in evaluations),

@@ -108,6 +108,11 @@ cdef class DelayEstimator:
     recompute_every : int >= 0
         Recompute one lag's cross sum exactly every that many samples, cycling through the lags
         (drift control; 0 disables it).
+    track_radius, track_margin, track_min_peak, track_switch, track_ratio
+        Peak tracking near the last accepted lag (radius in lags, 0 = off; switch in
+        evaluations; ratio in [0, 1], default 0.5: the track also gives way to a far peak whose
+        ``1 - r`` is under ``track_ratio`` times the local peak's, 0 = off), see
+        ``estimator_cy.reference.PeakTracker``.
 
     The estimate returned at sample ``k`` is based on ``y[k-W+1 .. k]``: it describes the delay
     averaged over the last ``W`` samples, i.e. centred about ``(W - 1) / 2`` samples ago.
@@ -125,10 +130,10 @@ cdef class DelayEstimator:
     def __init__(self, window, max_lag, min_lag=0, decimation=1, *, min_variance=1e-12,
                  min_peak=0.5, ambiguity=0.02, ambiguity_min_separation=_DEFAULT_SEP,
                  recompute_every=1, track_radius=0, track_margin=0.1, track_min_peak=0.4,
-                 track_switch=1):
+                 track_switch=1, track_ratio=0.5):
         p = _validate_params(window, max_lag, min_lag, decimation, min_variance, min_peak,
                              ambiguity, ambiguity_min_separation, recompute_every, track_radius,
-                             track_margin, track_min_peak, track_switch)
+                             track_margin, track_min_peak, track_switch, track_ratio)
         if self.ubuf != NULL:
             raise RuntimeError("DelayEstimator.__init__ called twice")
         self.window = p["window"]
@@ -144,6 +149,7 @@ cdef class DelayEstimator:
         self.track_margin = p["track_margin"]
         self.track_min_peak = p["track_min_peak"]
         self.track_switch = p["track_switch"]
+        self.track_ratio = p["track_ratio"]
         self._expire = max(1, self.window // self.decimation)
         self.L = self.max_lag - self.min_lag + 1
         self.NU = self.window + self.max_lag + 1
@@ -353,8 +359,8 @@ cdef class DelayEstimator:
 
     cdef Py_ssize_t _local_peak(self, double rmax, double isdy) noexcept nogil:
         """Index of the peak within track_radius of the track, or -1 when it has collapsed
-        (edge of the search range, below track_min_peak, or more than track_margin under
-        rmax); see estimator_cy.reference.PeakTracker."""
+        (edge of the search range, below track_min_peak, more than track_margin under rmax, or
+        1 - rmax under track_ratio times its own 1 - r); see estimator_cy.reference.PeakTracker."""
         cdef Py_ssize_t lo = self._trk - self.track_radius, hi = self._trk + self.track_radius
         cdef Py_ssize_t j, jl = -1
         cdef double rl = -INFINITY, v
@@ -375,6 +381,8 @@ cdef class DelayEstimator:
             return -1
         if rl < self.track_min_peak or rl < rmax - self.track_margin:
             return -1
+        if self.track_ratio > 0.0 and 1.0 - rmax < self.track_ratio * (1.0 - rl):
+            return -1           # the far peak explains the window far better
         return jl
 
     cdef inline void _set(self, int reason, double lag, double rmax, Py_ssize_t peak) noexcept nogil:

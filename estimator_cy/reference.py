@@ -27,8 +27,9 @@ Conventions shared with the kernel (all lags and windows in samples):
 * Peak tracking (``track_radius > 0``, see :class:`PeakTracker`): once an estimate has been
   accepted, the peak is looked for within ``track_radius`` lags of the last accepted one first;
   a strong peak elsewhere takes over only after it has beaten the local one (by more than
-  ``track_margin``, or the local one has collapsed below ``track_min_peak``) at ``track_switch``
-  evaluations, staying put meanwhile (those evaluations are ``ambiguous``).
+  ``track_margin``, or the local one has collapsed below ``track_min_peak``, or the far one's
+  ``1 - r`` is under ``track_ratio`` times the local one's) at ``track_switch`` evaluations,
+  staying put meanwhile (those evaluations are ``ambiguous``).
 """
 from __future__ import annotations
 
@@ -85,7 +86,7 @@ def _float_arg(name, value, lo=None, hi=None):
 def validate_params(window, max_lag, min_lag=0, decimation=1, min_variance=1e-12, min_peak=0.5,
                     ambiguity=0.02, ambiguity_min_separation=DEFAULT_AMBIGUITY_MIN_SEPARATION,
                     recompute_every=1, track_radius=0, track_margin=0.1, track_min_peak=0.4,
-                    track_switch=1):
+                    track_switch=1, track_ratio=0.5):
     """Check and normalise the estimator arguments; raise ``ValueError`` naming the bad one.
 
     Returns a dict with the same keys, ints as ``int`` and reals as ``float``.
@@ -111,6 +112,7 @@ def validate_params(window, max_lag, min_lag=0, decimation=1, min_variance=1e-12
         track_margin=_float_arg("track_margin", track_margin, lo=0.0),
         track_min_peak=_float_arg("track_min_peak", track_min_peak, lo=-1.0, hi=1.0),
         track_switch=_int_arg("track_switch", track_switch, 1),
+        track_ratio=_float_arg("track_ratio", track_ratio, lo=0.0, hi=1.0),
     )
 
 
@@ -188,7 +190,10 @@ class PeakTracker:
     * ``"local"``: accept ``index``, the local peak, without the ``weak`` and ``ambiguous`` gates.
       The local peak is the maximum of ``r`` within ``radius`` indices of the track; it must be a
       local maximum (not a search-range edge that ``r`` still rises across), at least
-      ``min_peak`` (the tracker's own) and within ``margin`` of ``r[j]``;
+      ``min_peak`` (the tracker's own), within ``margin`` of ``r[j]``, and, with ``ratio`` > 0,
+      ``1 - r[j]`` must be at least ``ratio`` times its own ``1 - r`` (a far peak that leaves
+      less than that share of the local one's misfit explains the window far better: with r
+      0.98 against 0.90, 0.02 < 0.5 x 0.10, the track gives way although the margin holds);
     * ``"disputed"`` (reason ``ambiguous``): the local peak failed and the global one is strong
       (``r[j] >= strong``, the estimator's ``min_peak``). Disputed evaluations whose global peaks
       stay within ``radius`` of each other count up; at ``switch`` of them the track gives way
@@ -199,9 +204,9 @@ class PeakTracker:
     without one drop it.
     """
 
-    def __init__(self, radius, margin, min_peak, switch, strong, expire):
+    def __init__(self, radius, margin, min_peak, switch, strong, expire, ratio=0.0):
         self.radius, self.margin, self.min_peak, self.switch = radius, margin, min_peak, switch
-        self.strong, self.expire = strong, expire
+        self.strong, self.expire, self.ratio = strong, expire, ratio
         self.reset()
 
     def reset(self):
@@ -221,7 +226,9 @@ class PeakTracker:
             rl = float(r[jl])
             edge = (jl == lo and lo > 0 and r[lo - 1] > rl) or \
                 (jl == hi and hi < n - 1 and r[hi + 1] > rl)
-            if not edge and rl >= self.min_peak and rl >= float(r[j]) - self.margin:
+            far_better = self.ratio > 0 and 1.0 - float(r[j]) < self.ratio * (1.0 - rl)
+            if not edge and rl >= self.min_peak and rl >= float(r[j]) - self.margin \
+                    and not far_better:
                 self.far = 0
                 return "local", jl
         self.idle += 1
@@ -284,13 +291,14 @@ class ReferenceDelayEstimator:
     def __init__(self, window, max_lag, min_lag=0, decimation=1, *, min_variance=1e-12,
                  min_peak=0.5, ambiguity=0.02,
                  ambiguity_min_separation=DEFAULT_AMBIGUITY_MIN_SEPARATION, recompute_every=1,
-                 track_radius=0, track_margin=0.1, track_min_peak=0.4, track_switch=1):
+                 track_radius=0, track_margin=0.1, track_min_peak=0.4, track_switch=1,
+                 track_ratio=0.5):
         p = validate_params(window, max_lag, min_lag, decimation, min_variance, min_peak,
                             ambiguity, ambiguity_min_separation, recompute_every, track_radius,
-                            track_margin, track_min_peak, track_switch)
+                            track_margin, track_min_peak, track_switch, track_ratio)
         self._tracker = PeakTracker(p["track_radius"], p["track_margin"], p["track_min_peak"],
                                     p["track_switch"], p["min_peak"],
-                                    max(1, p["window"] // p["decimation"]))
+                                    max(1, p["window"] // p["decimation"]), p["track_ratio"])
         self._window = p["window"]
         self._max_lag = p["max_lag"]
         self._min_lag = p["min_lag"]

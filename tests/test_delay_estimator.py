@@ -411,6 +411,34 @@ def test_tracking_follows_a_persistent_step_and_has_no_far_outliers():
     assert first_new <= 1500 + 80 + 15 + 5
 
 
+def _periodic_step(noise=0.2, period=30, before=40, after=70, n=3000, at=1500):
+    """u: a sine of ``period`` samples plus low-pass noise; y: u delayed ``before`` samples up to
+    ``at``, ``after`` from there on (after - before = one period: the old lag stays a strong
+    peak of r, a little under the new one)."""
+    k = np.arange(n)
+    u = np.sin(2 * np.pi * k / period) + noise * lp_noise(n, 4)
+    d = np.where(k < at, before, after)
+    y = np.array([u[i - d[i]] if i >= d[i] else 0.0 for i in range(n)])
+    return u, y + 0.02 * np.random.default_rng(6).standard_normal(n)
+
+
+@pytest.mark.parametrize("ratio", [0.0, 0.5])
+def test_track_gives_way_to_a_far_peak_that_fits_far_better(ratio):
+    u, y = _periodic_step()
+    kw = dict(window=90, max_lag=100, min_peak=0.5, track_radius=6, track_margin=0.1,
+              track_min_peak=0.3, track_switch=15, track_ratio=ratio)
+    est, ref = DelayEstimator(**kw), ReferenceDelayEstimator(**kw)
+    a, b = est.update_many(u, y), ref.update_many(u, y)
+    assert est.track_ratio == ratio
+    assert np.array_equal(np.isnan(a), np.isnan(b))
+    assert np.nanmax(np.abs(a - b)) < 1e-9
+    r = est.correlation
+    # the old lag is still within the margin of the new peak at the end ...
+    assert r[70] - 0.1 < r[40] < r[70] and 1.0 - r[70] < 0.5 * (1.0 - r[40])
+    # ... so only the ratio lets the track move to it
+    assert np.nanmedian(a[-500:]) == pytest.approx(70 if ratio else 40, abs=1)
+
+
 def test_release_track_makes_the_next_peak_global():
     u, y = _jittered_step(3)
     est = DelayEstimator(80, 120, min_peak=0.5, track_radius=6, track_switch=1000)
@@ -424,6 +452,9 @@ def test_release_track_makes_the_next_peak_global():
 def test_tracking_arguments_are_checked():
     with pytest.raises(ValueError, match="track_switch"):
         DelayEstimator(10, 5, track_switch=0)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="track_ratio"):
+            DelayEstimator(10, 5, track_ratio=bad)
     with pytest.raises(ValueError, match="track_radius"):
         DelayEstimator(10, 5, track_radius=-1)
 

@@ -3,14 +3,19 @@
 Runs the self-correcting sinusoidal scenario at 1 kHz in lockstep (a) with the servo in-process
 on python-can's ``virtual`` interface (notifier thread), (b) in-process on ``hilsync`` (frames
 handled in the sender's thread), (c) with the servo in a separate process over the loopback
-socketcand hub, and (d) the direct plant as the in-run baseline. Prints the ratio of simulated
-to wall time, and the hub's rate as a fraction of the direct plant's measured in the same run
-(host speed cancels out of most of that one). Targets: in-process >= 10x real time, across
-processes >= 2x, and a hub/direct ratio of at least twice the one measured before the hub path
-batched its frames and served the servo in the hub's thread: ``--baseline-ratio`` (default
-1/36, measured so on a slow host). The ratio still depends on the host (the direct plant is
-bound by compute, the hub by wake-ups and system calls): for a verdict on another host, measure
-the baseline there with this script at the commit before that change.
+socketcand hub, and (d) the direct plant as the in-run baseline, through the per-cycle path
+(Python calls the drive and the cycle every sample, as a bus session does; the compiled fast
+path a direct lockstep run takes now did not exist when the baseline ratio was measured).
+Prints the ratio of simulated to wall time, and the hub's rate as a fraction of the direct
+plant's measured in the same run (host speed cancels out of most of that one). Targets:
+in-process >= 10x real time, across processes >= 2x, and a hub/direct ratio of at least twice
+the one measured before the hub path batched its frames and served the servo in the hub's
+thread: ``--baseline-ratio`` (default 1/36, measured so on a slow host). The ratio still
+depends on the host (the direct plant is bound by compute, the hub by wake-ups and system
+calls) and on the direct path's own speed, which has grown since (the compiled cycle, the
+formatter: 250-420x real time here now): the ratio target reads against a baseline of older
+code, so measure the baseline with this script at the commit before that change, on the host
+that judges.
 
 The direct and hub cases run ``--repeat`` times, alternating, and the best of each is kept: on
 a shared machine the slowest runs measure the neighbours.
@@ -40,9 +45,17 @@ def parse_ratio(text: str) -> float:
     return float(num) / float(den) if den else float(num)
 
 
+class PerCycleSession(Session):
+    """A session without the compiled lockstep fast path (the cycle structure of a bus
+    session, and of every direct session when the baseline ratio was measured)."""
+
+    def _block_cycles(self) -> bool:
+        return False
+
+
 def ratio(cfg) -> tuple[float, str]:
     t0 = time.perf_counter()
-    res = Session(cfg).run()
+    res = PerCycleSession(cfg).run()
     wall = time.perf_counter() - t0
     return res.summary["metrics"]["simulated_s"] / wall, res.outcome
 
@@ -74,7 +87,7 @@ def main(argv=None) -> int:
             hub_runs.append(r)
             hub_outcomes.append(out)
     d_best, h_best = max(direct), max(hub_runs)
-    rows.append(["direct plant (baseline)", "completed", f"{d_best:.1f}x", "-", ""])
+    rows.append(["direct plant, per-cycle path (baseline)", "completed", f"{d_best:.1f}x", "-", ""])
     if not args.hub_only:
         r, out = ratio(drive("virtual-servo-inprocess.yaml", "drive.bus.interface=virtual"))
         rows.append(["in-process, python-can virtual bus", out, f"{r:.1f}x", "(info)", ""])

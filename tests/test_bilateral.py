@@ -123,7 +123,6 @@ def test_history_reads_past_interpolated():
 
 @pytest.mark.parametrize("name, pos_rms, force_rel, peak, pen", [
     ("bilateral1-no-delay", 0.0003, 0.03, 15.0, 0.003),
-    ("bilateral2-none-constant", 0.002, 0.15, 15.0, 0.003),
     ("bilateral3-cdob-constant", 0.002, 0.25, 15.0, 0.003),
     ("bilateral4-smith-right", 0.001, 0.25, 10.0, 0.003),
     ("bilateral4b-smith-wrong", 0.001, 0.25, 10.0, 0.003),
@@ -190,7 +189,7 @@ MATRIX_BASE = {"four_channel": "bilateral5a-self-correcting-constant",
 
 
 @pytest.mark.parametrize("arch, comp, outcome, pos_rms, force_rel", [
-    ("four_channel", "none", "completed", 0.002, 0.15),
+    ("four_channel", "none", "completed", None, None),  # oscillates: see the test below
     ("four_channel", "cdob", "completed", 0.001, 0.25),
     ("four_channel", "smith", "completed", 0.001, 0.25),
     ("four_channel", "smith_adaptive", "completed", 0.001, 0.25),
@@ -262,10 +261,27 @@ def test_position_force_uncompensated_is_three_times_worse():
     assert none["peak_contact_force_N"] > 3 * comp["peak_contact_force_N"]
 
 
+def test_four_channel_uncompensated_oscillates_where_the_smith_holds():
+    """At the four-channel gains (Kp 8100, Kv 40, Kf 1: transparency 0.99 without delay) the
+    uncompensated loop under 0.2 s oscillates in contact and after the release (the slave hits
+    the wall at many times the hand's force and swings tens of mm); the self-correcting Smith
+    at the same gains holds the contact: force error at least 3x lower (the bench's T2)."""
+    res_n, none = run("bilateral2-none-constant")
+    res_c, comp = run("bilateral5a-self-correcting-constant")
+    assert res_c.outcome == "completed", res_c.stop_reason
+    assert none["force_error_rms_N"] > 3 * comp["force_error_rms_N"]
+    assert none["peak_contact_force_N"] > 5 * comp["peak_contact_force_N"]
+    assert none["max_penetration_m"] > 5 * comp["max_penetration_m"]
+    x_s = res_n.rec[6500:, COL["x_s"]]  # released, back to 0: free-space swing
+    assert float(np.ptp(x_s)) > 0.01
+    _, nodelay = run("bilateral1-no-delay")
+    assert nodelay["transparency"] > 0.95 and nodelay["force_error_rel_peak"] < 0.03
+
+
 def test_four_channel_force_error_floor_is_the_operators_force_change():
     """With the environment model right the slave reproduces the master's force a T1 later,
     so the force error f̂_m(t) + f̂_s(t - T2) is the operator's own force change over one round
-    trip (docs/bilateral.md): the reason no compensation can be 3x better than none here."""
+    trip (docs/bilateral.md): the floor of any compensation on this metric."""
     res, m = run("bilateral5c-self-correcting-sine-known-environment",
                  "link.round_trip={kind: constant, delay_s: 0.2}")
     rec = res.rec

@@ -6,11 +6,11 @@ How close a CANopen run is to the direct run of the same seeds: the force comman
 an int16 in per mille of the rated force (50 N in the bilateral drive files: steps of 0.05 N,
 rounding error at most 0.025 N a cycle) and positions as whole encoder counts (1 um), which
 the direct backend quantises the same way. Under the four-channel loop each axis sees about
-Mn Kp / 2 = 225 N/m, so the rounding acts as a dead band of 0.025 N / 225 N/m = 0.11 mm at
-worst; it is a zero-mean dither, not a bias, so the metrics move far less: measured on
-bilateral1-no-delay, positions within 25 um, position error rms 0.03 um apart (of 67 um),
-force error rms 1.1 mN apart (of 47 mN), transparency 1e-4 apart, peak contact force 1 mN.
-The bounds below are about ten times those, well inside the dead band, and hold whatever the
+Mn Kp / 2 = 2025 N/m, so the rounding acts as a dead band of 0.025 N / 2025 N/m = 12 um at
+worst; it is a zero-mean dither, not a bias, so the metrics move little: measured on
+bilateral1-no-delay, positions within 24 um, position error rms 0.07 um apart (of 8.8 um),
+force error rms 0.6 mN apart (of 45 mN), transparency 0.001 apart, peak contact force 3 mN.
+The bounds below are four to twenty times those, and hold whatever the
 host's speed (lockstep: time passes only with SYNC).
 """
 from __future__ import annotations

@@ -18,8 +18,8 @@ bilateral:
   architecture: four_channel
   compensation: none
   mass_kg: 0.5
-  kp: 900.0
-  kv: 60.0
+  kp: 8100.0
+  kv: 40.0
   kf: 1.0
 link:
   round_trip: {kind: constant, delay_s: 0.0}

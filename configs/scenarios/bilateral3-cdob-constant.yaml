@@ -18,8 +18,8 @@ bilateral:
   architecture: four_channel
   compensation: cdob
   mass_kg: 0.5
-  kp: 900.0
-  kv: 60.0
+  kp: 8100.0
+  kv: 40.0
   kf: 1.0
   cdob_cutoff_rad_s: 100.0
 link:

@@ -18,8 +18,8 @@ bilateral:
   architecture: four_channel
   compensation: smith
   mass_kg: 0.5
-  kp: 900.0
-  kv: 60.0
+  kp: 8100.0
+  kv: 40.0
   kf: 1.0
   smith_delay_s: 0.2
 link:

@@ -18,8 +18,8 @@ bilateral:
   architecture: four_channel
   compensation: smith_adaptive
   mass_kg: 0.5
-  kp: 900.0
-  kv: 60.0
+  kp: 8100.0
+  kv: 40.0
   kf: 1.0
   delay_source: correlation
   smith_delay_s: 0.2

@@ -105,8 +105,10 @@ def session(path: str, duration_s: float, seed: int, overrides=()) -> tuple:
 
 
 def invisible(truth: np.ndarray, truth_no_fwd_loss: np.ndarray, first: int) -> float:
-    """RMS [s] of the forward-loss part of the effective round trip from sample ``first`` on."""
-    d = (truth - truth_no_fwd_loss)[first:]
+    """RMS [s] of the forward-loss part of the effective round trip from sample ``first`` on
+    (over the shorter of the two runs: one may have stopped)."""
+    n = min(truth.size, truth_no_fwd_loss.size)
+    d = (truth[:n] - truth_no_fwd_loss[:n])[first:]
     d = d[np.isfinite(d)]
     return float(np.sqrt(np.mean(d ** 2))) if d.size else 0.0
 

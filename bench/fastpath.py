@@ -68,12 +68,18 @@ def run_once(cls, name: str, overrides: list[str], record: bool) -> tuple[float,
             h.hexdigest() if record else "")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parse_args(argv, doc: str) -> tuple[argparse.Namespace, list[str]]:
+    """``--repeat`` and ``--duration`` [s] of a fast-path bench, and the overrides of its runs
+    (that duration at 1 kHz)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--duration", type=float, default=10.0)
     args = ap.parse_args(argv)
-    overrides = [f"duration_s={args.duration}", "sample_time_s=0.001"]
+    return args, [f"duration_s={args.duration}", "sample_time_s=0.001"]
+
+
+def main(argv=None) -> int:
+    args, overrides = parse_args(argv, __doc__)
     rows, ok_all = [], True
     for name in SCENARIOS:
         for record in (True, False):

@@ -30,14 +30,13 @@ ratio <= per-cycle / E.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import tempfile
 import time
 from contextlib import contextmanager
 
 import numpy as np
-from fastpath import FastSession, PerCycleSession, run_once
+from fastpath import FastSession, PerCycleSession, parse_args, run_once
 
 from _common import scenario_path, table
 
@@ -140,11 +139,7 @@ def replay_estimator(name: str, s: Session, overrides: list[str], n: int,
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--duration", type=float, default=10.0)
-    args = ap.parse_args(argv)
-    overrides = [f"duration_s={args.duration}", "sample_time_s=0.001"]
+    args, overrides = parse_args(argv, __doc__)
     if args.duration * 1000 > 32768:
         raise SystemExit("--duration: at most 32.7 s (the replays read the whole run from the "
                          "record ring)")

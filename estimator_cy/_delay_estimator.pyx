@@ -80,6 +80,48 @@ def _sample_pairs(u, y):
     return ua, ya, np.empty(ua.shape[0], dtype=np.float64)
 
 
+ctypedef fused _Estimator:
+    DelayEstimator
+    ConsensusEstimator
+
+
+cdef _step_many(_Estimator est, u, y):
+    """``est._step`` over arrays of samples, without the GIL; the per-sample outputs."""
+    ua, ya, out = _sample_pairs(u, y)
+    cdef const double[::1] uv = ua
+    cdef const double[::1] yv = ya
+    cdef double[::1] ov = out
+    cdef Py_ssize_t i, n = ua.shape[0]
+    with nogil:
+        for i in range(n):
+            ov[i] = est._step(uv[i], yv[i])
+    return out
+
+
+cdef inline void _put2(double* buf, Py_ssize_t i, Py_ssize_t n, double v) noexcept nogil:
+    """Store ``v`` at ``i`` in both copies of a ring of length ``n`` stored twice."""
+    buf[i] = v
+    buf[i + n] = v
+
+
+cdef inline Py_ssize_t _back(Py_ssize_t p, Py_ssize_t n) noexcept nogil:
+    """Ring head ``p`` of a ring of length ``n`` moved back one sample."""
+    return (p - 1) if p > 0 else (n - 1)
+
+
+cdef inline double _offset_sample(double x, double* off, bint* off_set, long long* last_bad,
+                                  long long k) noexcept nogil:
+    """``x`` minus the channel's offset (set by its first finite sample); a non-finite ``x``
+    is stored as the offset (0 returned) and recorded in ``last_bad`` as sample ``k``."""
+    if isfinite(x):
+        if not off_set[0]:
+            off[0] = x          # first finite sample: initial reference offset
+            off_set[0] = True
+        return x - off[0]
+    last_bad[0] = k
+    return 0.0
+
+
 cdef class DelayEstimator:
     """Incremental delay estimator: lag (samples) of maximum Pearson correlation of ``y`` with ``u``.
 
@@ -223,12 +265,9 @@ cdef class DelayEstimator:
             isd = 1.0 / sqrt(du)
             a = w * isd
             b = s * isd
-        self.ringA[i] = a
-        self.ringA[i + self.M] = a
-        self.ringB[i] = b
-        self.ringB[i + self.M] = b
-        self.ringS[i] = s
-        self.ringS[i + self.M] = s
+        _put2(self.ringA, i, self.M, a)
+        _put2(self.ringB, i, self.M, b)
+        _put2(self.ringS, i, self.M, s)
 
     cdef void _shift(self, double a, double b) noexcept nogil:
         """Move the offsets by (a, b): shift buffers, re-express every sum. O(W + L)."""
@@ -423,34 +462,20 @@ cdef class DelayEstimator:
     cdef double _step(self, double u, double y) noexcept nogil:
         cdef Py_ssize_t W = self.window
         cdef bint ev
-        cdef double ub = 0.0, yb = 0.0, uo, yo, best
+        cdef double ub, yb, uo, yo, best
         cdef Py_ssize_t jb
         self.k += 1
         # a non-finite sample is stored as the channel's offset (0 here): harmless for the sums,
         # which stay exactly consistent with the stored history; the gate reports "non_finite"
         # until it has left every window, after which nothing of it remains
-        if isfinite(u):
-            if not self.off_u_set:
-                self.off_u = u          # first finite sample: initial reference offset
-                self.off_u_set = True
-            ub = u - self.off_u
-        else:
-            self.last_bad_u = self.k
-        if isfinite(y):
-            if not self.off_y_set:
-                self.off_y = y
-                self.off_y_set = True
-            yb = y - self.off_y
-        else:
-            self.last_bad_y = self.k
+        ub = _offset_sample(u, &self.off_u, &self.off_u_set, &self.last_bad_u, self.k)
+        yb = _offset_sample(y, &self.off_y, &self.off_y_set, &self.last_bad_y, self.k)
         # advance the three ring heads (newest sample at the head, older ones at higher indices)
-        self.pu = (self.pu - 1) if self.pu > 0 else (self.NU - 1)
-        self.py = (self.py - 1) if self.py > 0 else (self.NY - 1)
-        self.pr = (self.pr - 1) if self.pr > 0 else (self.M - 1)
-        self.ubuf[self.pu] = ub
-        self.ubuf[self.pu + self.NU] = ub
-        self.ybuf[self.py] = yb
-        self.ybuf[self.py + self.NY] = yb
+        self.pu = _back(self.pu, self.NU)
+        self.py = _back(self.py, self.NY)
+        self.pr = _back(self.pr, self.M)
+        _put2(self.ubuf, self.pu, self.NU, ub)
+        _put2(self.ybuf, self.py, self.NY, yb)
 
         # incremental window sums and this step's ring coefficients
         uo = self.ubuf[self.pu + W]
@@ -503,15 +528,7 @@ cdef class DelayEstimator:
         """Feed arrays of samples; return the per-sample outputs of :meth:`update` (float64)."""
         if self.ubuf == NULL:
             raise RuntimeError("DelayEstimator not initialised")
-        ua, ya, out = _sample_pairs(u, y)
-        cdef const double[::1] uv = ua
-        cdef const double[::1] yv = ya
-        cdef double[::1] ov = out
-        cdef Py_ssize_t i, n = ua.shape[0]
-        with nogil:
-            for i in range(n):
-                ov[i] = self._step(uv[i], yv[i])
-        return out
+        return _step_many(self, u, y)
 
     @property
     def lag(self):
@@ -648,15 +665,7 @@ cdef class ConsensusEstimator:
 
     def update_many(self, u, y):
         """Feed arrays of samples; return the per-sample outputs of :meth:`update`."""
-        ua, ya, out = _sample_pairs(u, y)
-        cdef const double[::1] uv = ua
-        cdef const double[::1] yv = ya
-        cdef double[::1] ov = out
-        cdef Py_ssize_t i, n = ua.shape[0]
-        with nogil:
-            for i in range(n):
-                ov[i] = self._step(uv[i], yv[i])
-        return out
+        return _step_many(self, u, y)
 
     @property
     def lag(self):

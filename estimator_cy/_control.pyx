@@ -115,6 +115,24 @@ cdef class RobotSide:
         return self.actuate(u_d, force_limit)
 
 
+cdef inline void _model_step(MasterSide m, double up, double ts) noexcept nogil:
+    """One period of the nominal model 1/(Mn s^2) under a zero-order hold of ``up``, pushed
+    onto the Smith history."""
+    m.x_m += m.v_m * ts + 0.5 * up / m.mn * ts * ts
+    m.v_m += up / m.mn * ts
+    m.head = (m.head + 1) % m.hist_len
+    m.hist_x[m.head] = m.x_m
+    m.hist_v[m.head] = m.v_m
+    if m.count < m.hist_len:
+        m.count += 1
+
+
+cdef inline void _cdob_model_step(MasterSide m, double d, double ts) noexcept nogil:
+    """One period of the CDOB's model 1/(Mn s^2) driven by its estimate ``d``."""
+    m.x_d += m.v_d * ts + 0.5 * d / m.mn * ts * ts
+    m.v_d += d / m.mn * ts
+
+
 cdef class MasterSide:
     """Master side: PD (acceleration form) on a delay-compensated prediction.
 
@@ -218,19 +236,12 @@ cdef class MasterSide:
         cdef double ts = self.ts, c = self.mn * self.gc, up = self.u_prev, d, um_in
         cdef double dsamp, vm_past, hp
         # Nominal model 1/(Mn s^2), exact under a zero-order hold of u_{k-1}.
-        self.x_m += self.v_m * ts + 0.5 * up / self.mn * ts * ts
-        self.v_m += up / self.mn * ts
-        self.head = (self.head + 1) % self.hist_len
-        self.hist_x[self.head] = self.x_m
-        self.hist_v[self.head] = self.v_m
-        if self.count < self.hist_len:
-            self.count += 1
+        _model_step(self, up, ts)
         # CDOB: d = LPF_gc(u + Mn gc v_fb) - Mn gc v_fb ~ LPF(u(t) - u(t - T)).
         self.zc += self.ac * ((up + c * v_fb) - self.zc)
         d = self.zc - c * v_fb
         self.d_cdob = d
-        self.x_d += self.v_d * ts + 0.5 * d / self.mn * ts * ts
-        self.v_d += d / self.mn * ts
+        _cdob_model_step(self, d, ts)
         # Estimator inputs: y_f = LPF_gc(u) - d ~ LPF_gc(u(t - T)); u_f goes through the same
         # chain the feedback went through (half-sample difference quotient, velocity filter).
         self.ufp += self.ac * (up - self.ufp)
@@ -302,15 +313,8 @@ cdef class MasterSide:
         cdef Py_ssize_t _k
         cdef double ts = self.ts, up = self.u_prev, d = self.d_cdob
         for _k in range(cycles):
-            self.x_m += self.v_m * ts + 0.5 * up / self.mn * ts * ts
-            self.v_m += up / self.mn * ts
-            self.head = (self.head + 1) % self.hist_len
-            self.hist_x[self.head] = self.x_m
-            self.hist_v[self.head] = self.v_m
-            if self.count < self.hist_len:
-                self.count += 1
-            self.x_d += self.v_d * ts + 0.5 * d / self.mn * ts * ts
-            self.v_d += d / self.mn * ts
+            _model_step(self, up, ts)
+            _cdob_model_step(self, d, ts)
         self.u_prev2 = up
 
     def py_hold(self, Py_ssize_t cycles):

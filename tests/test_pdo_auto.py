@@ -1,15 +1,15 @@
 """``drive.pdo: auto``: the exact CiA 301 SDO sequence the master writes (a scripted drive, as in
-test_canopen_bytes.py), the restore on exit, refusals named by object, the virtual servo refusing
-what a real node refuses, and a session against a node that starts with another mapping."""
+test_canopen_bytes.py: the harness of _can_trace.py), the restore on exit, refusals named by
+object, the virtual servo refusing what a real node refuses, and a session against a node that
+starts with another mapping."""
 from __future__ import annotations
 
 import dataclasses
 
 import pytest
-from test_canopen_bytes import U8, U32, Peer, ScriptedDrive, default_table, frames, make_cfg
+from _can_trace import U8, U32, default_table, frames, make_cfg, node_peers, scripted_drives
 
 import virtual_servo.inprocess as inprocess
-from drivers.canopen_drive import CanopenDrive
 from drivers.protocol.cia301 import entry_for
 from drivers.protocol.drive import DriveError
 from hil.config import load_config
@@ -110,18 +110,8 @@ def pdo_writes(sent) -> list:
 
 @pytest.fixture
 def scripted():
-    made = []
-
-    def make(table, **drive):
-        bus = ScriptedDrive(table)
-        drv = CanopenDrive.from_config(make_cfg(**drive), bus=bus)
-        made.append((drv, bus))
-        return drv, bus
-
-    yield make
-    for drv, bus in made:
-        drv.close()
-        bus.shutdown()
+    with scripted_drives() as make:
+        yield lambda table, **drive: make(make_cfg(**drive), table)
 
 
 def test_auto_mapping_sdo_sequence_and_restore(scripted):
@@ -178,24 +168,10 @@ def test_a_refused_entry_names_the_object(scripted):
 # -- the virtual servo node refuses what a real node refuses ----------------------------------
 @pytest.fixture
 def node_peer():
-    made = []
+    from virtual_servo._plant import Plant
 
-    def make(**kw):
-        import can
-
-        from virtual_servo._plant import Plant
-
-        peer = Peer()
-        nbus = can.Bus(interface="virtual", channel=peer.channel)
-        node = VirtualServoNode(nbus, 1, Plant(0.001, 1.0), 0.001, 100.0, 1e6, **kw)
-        made.append((node, nbus, peer))
-        return node, peer
-
-    yield make
-    for node, nbus, peer in made:
-        node.close()
-        nbus.shutdown()
-        peer.bus.shutdown()
+    with node_peers(lambda: Plant(0.001, 1.0)) as make:
+        yield make
 
 
 def test_node_refuses_non_mappable_and_too_long(node_peer):

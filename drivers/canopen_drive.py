@@ -650,10 +650,7 @@ class CanopenDrive(Cia402Drive):
             except Exception as exc:  # noqa: BLE001 - a dead bus; the session is ending
                 log.warning("%s: bus shutdown failed: %s", self.where, exc)
         self._bus = None
-        if self._logger is not None:
-            with self._log_lock:
-                self._logger.stop()
-            self._logger = None
+        self._stop_logger()
 
     def _release_shared(self) -> None:
         shared = self._shared
@@ -665,6 +662,10 @@ class CanopenDrive(Cia402Drive):
         self._network = None
         self._node = None
         self._bus = None
+        self._stop_logger()
+
+    def _stop_logger(self) -> None:
+        """Stop and drop the ``can_log`` logger, if any."""
         if self._logger is not None:
             with self._log_lock:
                 self._logger.stop()

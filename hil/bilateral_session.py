@@ -35,6 +35,8 @@ from hil.session import (
     LATENESS_CAPACITY,
     OUTCOME_EXIT,
     RAMP_CYCLES,
+    arming_figures,
+    arming_hold_force,
     make_estimator,
     open_drive,
     package_versions,
@@ -284,17 +286,6 @@ class _Interrupted(BaseException):
         self.signum = signum
 
 
-def _hold_force(axis_cfg: Any, mode: str):
-    """The arming force [N] of one axis as a function of its position [m]: zero, or the
-    identified idle disturbance (robot.rfob bias and ripple) cancelled, as the single-axis
-    session arms."""
-    r = axis_cfg.robot.rfob
-    if mode == "zero" or (r.bias_force_N == 0.0 and r.bias_ripple_N == 0.0):
-        return lambda x: 0.0
-    bias, ripple, period = r.bias_force_N, r.bias_ripple_N, r.bias_ripple_period_m
-    return lambda x: -(bias + ripple * math.sin(2.0 * math.pi * x / period))
-
-
 def _arm(loaded: bl.LoadedBilateral, drives: dict, check_signal) -> dict:
     """Arming on the wall clock, both drives enabled and without control (zero force or the
     bias cancelled, ``realtime.arming_force``): passed once both answered
@@ -309,8 +300,8 @@ def _arm(loaded: bl.LoadedBilateral, drives: dict, check_signal) -> dict:
     budget = max(2 * needed, int(math.ceil(rt.arming_timeout_s / ts)))
     limit = IN_TIME_FRACTION * ts
     exchange = np.full(budget, np.nan)
-    hold = {"master": _hold_force(loaded.master, rt.arming_force),
-            "slave": _hold_force(loaded.slave, rt.arming_force)}
+    hold = {"master": arming_hold_force(loaded.master, rt.arming_force),
+            "slave": arming_hold_force(loaded.slave, rt.arming_force)}
     stale = dict.fromkeys(ROLES, 0)
     clock = RealtimeClock(ts, rt.spin_margin_s, capacity=budget)
     consecutive = best = late = host_missed = 0
@@ -340,15 +331,9 @@ def _arm(loaded: bl.LoadedBilateral, drives: dict, check_signal) -> dict:
         else:
             consecutive += 1
             best = max(best, consecutive)
-    ex = exchange[:i]
-    p99 = float(np.percentile(ex, 99)) if i else math.nan
-    figures: dict[str, Any] = {
-        "passed": consecutive >= needed, "cycles": i, "needed_consecutive": needed,
-        "best_consecutive": best, "late_cycles": late, "stale_cycles": stale,
-        "host_missed_cycles": host_missed,
-        "exchange_median_s": float(np.median(ex)) if i else None, "exchange_p99_s": p99,
-        "exchange_max_s": float(ex.max()) if i else None,
-        "fastest_period_s": math.ceil(p99 / IN_TIME_FRACTION * 1e4) / 1e4 if i else None}
+    figures = arming_figures(exchange, i, needed, consecutive, best, late, stale, host_missed)
+    p99 = figures["exchange_p99_s"]
+    figures["fastest_period_s"] = math.ceil(p99 / IN_TIME_FRACTION * 1e4) / 1e4 if i else None
     if not figures["passed"]:
         figures["reason"] = (
             f"arming: both drives answered in time in at most {best} consecutive cycles of {i} "

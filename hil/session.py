@@ -161,6 +161,32 @@ def prepare_realtime(rt: Any, ts: float, drives: Mapping[str, Drive]) -> list[st
     return warnings
 
 
+def arming_hold_force(axis_cfg: Any, mode: str):
+    """The force [N] commanded while arming, a function of the measured position [m]: zero,
+    or (``mode`` ``"bias"``, ``realtime.arming_force``) the identified idle disturbance of
+    ``axis_cfg`` cancelled (robot.rfob bias and ripple, as the DOB starts from), so that a motor
+    with a magnet bias does not drift off while the transport is tested; zero where nothing is
+    identified."""
+    r = axis_cfg.robot.rfob
+    if mode == "zero" or (r.bias_force_N == 0.0 and r.bias_ripple_N == 0.0):
+        return lambda x: 0.0
+    bias, ripple, period = r.bias_force_N, r.bias_ripple_N, r.bias_ripple_period_m
+    return lambda x: -(bias + ripple * math.sin(2.0 * math.pi * x / period))
+
+
+def arming_figures(exchange, i: int, needed: int, consecutive: int, best: int, late: int,
+                   stale: Any, host_missed: int) -> dict[str, Any]:
+    """The arming figures of ``i`` cycles whose exchange times [s] are ``exchange[:i]``
+    (without ``fastest_period_s`` and ``reason``, which the caller adds)."""
+    ex = exchange[:i]
+    return {"passed": consecutive >= needed, "cycles": i, "needed_consecutive": needed,
+            "best_consecutive": best, "late_cycles": late, "stale_cycles": stale,
+            "host_missed_cycles": host_missed,
+            "exchange_median_s": float(np.median(ex)) if i else None,
+            "exchange_p99_s": float(np.percentile(ex, 99)) if i else math.nan,
+            "exchange_max_s": float(ex.max()) if i else None}
+
+
 class Session:
     """One run of the loop against one drive."""
 
@@ -343,7 +369,7 @@ class Session:
 
     def _arm(self) -> dict:
         """Arming: cycle the enabled drive without control (zero force, or the identified idle
-        disturbance cancelled: see :meth:`_arming_force`) on the wall clock until it has
+        disturbance cancelled: see :func:`arming_hold_force`) on the wall clock until it has
         answered ``realtime.arming_cycles`` consecutive cycles in time (fresh feedback, the
         exchange within 80 % of the period), measuring the transport's round trip [s].
 
@@ -360,7 +386,7 @@ class Session:
         clock = RealtimeClock(ts, cfg.realtime.spin_margin_s, capacity=budget)
         consecutive = best = late = stale = 0
         host_missed = 0
-        hold = self._arming_force()
+        hold = arming_hold_force(cfg, cfg.realtime.arming_force)
         i = 0
         clock.start()
         while i < budget and consecutive < needed:
@@ -385,16 +411,10 @@ class Session:
             else:
                 consecutive += 1
                 best = max(best, consecutive)
-        ex = exchange[:i]
-        p99 = float(np.percentile(ex, 99)) if i else math.nan
+        figures = arming_figures(exchange, i, needed, consecutive, best, late, stale, host_missed)
+        p99 = figures["exchange_p99_s"]
         fastest = math.ceil(p99 / IN_TIME_FRACTION * 1e4) / 1e4 if i else math.nan
-        figures: dict[str, Any] = {
-                   "passed": consecutive >= needed, "cycles": i, "needed_consecutive": needed,
-                   "best_consecutive": best, "late_cycles": late, "stale_cycles": stale,
-                   "host_missed_cycles": host_missed,
-                   "exchange_median_s": float(np.median(ex)) if i else None,
-                   "exchange_p99_s": p99, "exchange_max_s": float(ex.max()) if i else None,
-                   "fastest_period_s": fastest}
+        figures["fastest_period_s"] = fastest
         if not figures["passed"]:
             figures["reason"] = (
                 f"arming: the drive answered in time in at most {best} consecutive cycles of "
@@ -404,19 +424,6 @@ class Session:
                 f"{fastest * 1e3:.3g} ms, sample_time_s is {ts * 1e3:.3g} ms")
             log.error(figures["reason"])
         return figures
-
-    def _arming_force(self):
-        """The force [N] commanded while arming, a function of the measured position [m]:
-        zero, or (``realtime.arming_force: bias``) the identified idle disturbance cancelled
-        (robot.rfob bias and ripple, as the DOB starts from), so that a motor with a magnet
-        bias does not drift off while the transport is tested; zero where nothing is
-        identified."""
-        r = self.cfg.robot.rfob
-        if self.cfg.realtime.arming_force == "zero" or (r.bias_force_N == 0.0
-                                                         and r.bias_ripple_N == 0.0):
-            return lambda x: 0.0
-        bias, ripple, period = r.bias_force_N, r.bias_ripple_N, r.bias_ripple_period_m
-        return lambda x: -(bias + ripple * math.sin(2.0 * math.pi * x / period))
 
     def _cycles(self, clock, bar) -> tuple[str, str]:
         """The control cycles until the end of the run or a stop: (outcome, stop_reason)."""

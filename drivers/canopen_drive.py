@@ -298,23 +298,23 @@ class CanopenDrive(Cia402Drive):
         try:
             data = self._node.sdo.upload(index, sub)
         except SdoCommunicationError:
-            closed = self._closed_error(f"reading 0x{index:04X}:{sub:02X}")
-            if closed is not None:
-                raise closed from None
-            raise self._no_answer("reading", index, sub) from None
+            raise self._sdo_failed("reading", index, sub) from None
         except SdoAbortedError as exc:
             return self._aborted("reading", index, sub, exc.code, missing_ok=missing_ok)
         return self._unpack(fmt, data)
+
+    def _sdo_failed(self, doing: str, index: int, sub: int) -> DriveError:
+        """The error of an SDO transfer that got no answer: the bus error when the connection
+        is gone, else the timeout."""
+        closed = self._closed_error(f"{doing} 0x{index:04X}:{sub:02X}")
+        return closed if closed is not None else self._no_answer(doing, index, sub)
 
     def _write(self, index: int, sub: int, fmt: str, value: int, why: str = "") -> None:
         self._ensure_sdo()
         try:
             self._node.sdo.download(index, sub, struct.pack(fmt, value))
         except SdoCommunicationError:
-            closed = self._closed_error(f"writing 0x{index:04X}:{sub:02X}")
-            if closed is not None:
-                raise closed from None
-            raise self._no_answer("writing", index, sub) from None
+            raise self._sdo_failed("writing", index, sub) from None
         except SdoAbortedError as exc:
             self._aborted("writing", index, sub, exc.code, value=value, why=why)
 

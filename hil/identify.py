@@ -417,6 +417,13 @@ def plot_fits(fits: dict, out_dir: Path) -> list[Path]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
+
+    def save(fig, ax, name: str) -> None:
+        ax.legend(loc="best")
+        files.append(out_dir / name)
+        fig.savefig(files[-1], dpi=110)
+        plt.close(fig)
+
     th = fits["theta_s"]
     fig, ax = plt.subplots(figsize=(8, 4.5))
     x, fb, v = fits["x"], fits["f_bias"], fits["v"]
@@ -427,10 +434,7 @@ def plot_fits(fits: dict, out_dir: Path) -> list[Path]:
     model = -(th[0] + th[1] * np.sin(2 * math.pi * xx / p) + th[2] * np.cos(2 * math.pi * xx / p))
     ax.plot(xx * 1e3, model, "k-", label="fit: bias(x)")
     ax.set(xlabel="position [mm]", ylabel="bias force [N]", title="Magnet bias force")
-    ax.legend(loc="best")
-    files.append(out_dir / "bias.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    save(fig, ax, "bias.png")
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     segs = np.array(fits["segments"])
@@ -439,10 +443,7 @@ def plot_fits(fits: dict, out_dir: Path) -> list[Path]:
     ax.plot(vv, th[3] * vv + th[4] * np.sign(vv), "k-",
             label=f"fit: {th[3]:.3g} v + {th[4]:.3g} sgn(v)")
     ax.set(xlabel="velocity [m/s]", ylabel="friction force [N]", title="Friction")
-    ax.legend(loc="best")
-    files.append(out_dir / "friction.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    save(fig, ax, "friction.png")
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     a, y = fits["a_exc"], fits["y_exc"]
@@ -450,10 +451,7 @@ def plot_fits(fits: dict, out_dir: Path) -> list[Path]:
     aa = np.linspace(a.min(), a.max(), 10)
     ax.plot(aa, fits["mass"] * aa, "k-", label=f"fit: M = {fits['mass']:.4g} kg")
     ax.set(xlabel="acceleration [m/s^2]", ylabel="force [N]", title="Moving mass")
-    ax.legend(loc="best")
-    files.append(out_dir / "mass.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    save(fig, ax, "mass.png")
     return files
 
 

@@ -12,6 +12,11 @@ with the correlation evaluated at every sample (decimation 1):
   per step; only a few hundred steps for the big case, it is slow);
 * the FFT normalised cross-correlation per step (``reference.fft_ncc_lag``, scipy.signal).
 
+It also times the tracked estimator (``track_radius`` 8) and the session's consensus estimator
+(the tracked one, its jumps confirmed by a second estimator over 1.5 windows fed means of
+``hil.loop_params.consensus_sub`` samples: 2 for the first size, read as 1 kHz, 10 for the
+second, read as 10 kHz, with the 10 ms agreement tolerance).
+
 Every figure is the best of several repeats (``time.perf_counter``). Targets: ours <= 1 us/sample
 at (300, 500) and <= 6 us/sample at (3000, 5000) with ``update_many``; FFT/ours >= 100 at (300, 500).
 Exit status 0 when every target passes.
@@ -32,6 +37,7 @@ from scipy.signal import lfilter
 from estimator_cy import DelayEstimator
 from estimator_cy._delay_estimator import ConsensusEstimator
 from estimator_cy.reference import ReferenceDelayEstimator, fft_ncc_lag
+from hil.loop_params import consensus_sub
 
 
 def signals(n, delay, seed=0):
@@ -64,16 +70,18 @@ def time_ours_many(w, lags, u, y, n, **kw):
     return run
 
 
-def time_consensus(w, lags, u, y, n, ratio=1.5, track_radius=8):
-    """The session's consensus estimator: the tracked primary (w) and the secondary over
-    ratio * w fed pair means (window, lags and radius in pairs)."""
+def time_consensus(w, lags, u, y, n, ts, ratio=1.5, track_radius=8, tol_s=0.01):
+    """The session's consensus estimator at the period ``ts`` [s]: the tracked primary (w) and
+    the secondary over ratio * w fed means of ``consensus_sub(tol_s, ts)`` samples (window,
+    lags and radius in those units), agreement within ``tol_s`` [s]."""
     span = int(ratio * w) + lags
+    sub = consensus_sub(tol_s, ts)
 
     def run():
         e = ConsensusEstimator(DelayEstimator(w, lags, track_radius=track_radius),
-                               DelayEstimator(int(round(ratio * w / 2)), lags // 2,
-                                              track_radius=track_radius // 2),
-                               10.0, 100, 2)
+                               DelayEstimator(int(round(ratio * w / sub)), lags // sub,
+                                              track_radius=max(1, track_radius // sub)),
+                               tol_s / ts, 100, sub)
         e.update_many(u[:span + 10], y[:span + 10])
         t0 = time.perf_counter()
         e.update_many(u[span + 10:span + 10 + n], y[span + 10:span + 10 + n])
@@ -133,11 +141,12 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     q = 0.2 if args.quick else 1.0
 
-    # (window, lags, samples for update_many, per-call, reference steps, FFT steps)
-    cases = [(300, 500, 200_000, 50_000, 1000, 2000),
-             (3000, 5000, 30_000, 10_000, 150, 300)]
+    # (window, lags, samples for update_many, per-call, reference steps, FFT steps, the period
+    # [s] the size stands for: 0.3 s / 0.5 s at 1 kHz and at 10 kHz)
+    cases = [(300, 500, 200_000, 50_000, 1000, 2000, 1e-3),
+             (3000, 5000, 30_000, 10_000, 150, 300, 1e-4)]
     rows, results = [], {}
-    for w, lags, n_many, n_call, n_ref, n_fft in cases:
+    for w, lags, n_many, n_call, n_ref, n_fft, ts in cases:
         n_many, n_call = max(1000, int(n_many * q)), max(500, int(n_call * q))
         n_ref, n_fft = max(20, int(n_ref * q)), max(50, int(n_fft * q))
         u, y = signals(w + lags + 20 + max(n_many, n_call, n_ref, n_fft), lags // 3)
@@ -145,7 +154,7 @@ def main(argv=None) -> int:
         run_many = time_ours_many(w, lags, u, y, n_many)
         t_many = best_of(rep, run_many)
         t_track = best_of(rep, time_ours_many(w, lags, u, y, n_many, track_radius=8))
-        t_cons = best_of(rep, time_consensus(w, lags, u, y, n_many))
+        t_cons = best_of(rep, time_consensus(w, lags, u, y, n_many, ts))
         t_call = best_of(rep, time_ours_call(w, lags, u, y, n_call))
         t_ref = best_of(1 if args.quick else 2, time_reference(w, lags, u, y, n_ref))
         t_fft = best_of(1 if args.quick else 3, time_fft(w, lags, u, y, n_fft))
@@ -166,7 +175,8 @@ def main(argv=None) -> int:
           + ", ".join(f"({w}, {lags}) {t_track * 1e6:.3f} us/sample, {t_track / t_many:.2f}x untracked, "
                       f"FFT/ours {t_fft / t_track:.0f}x"
                       for w, lags, t_many, _, _, _, t_fft, _, _, t_track in rows))
-    print("with consensus (tracked, second window 1.5x): "
+    print("with consensus (tracked, second window 1.5x, fed means of consensus_sub samples: "
+          f"{consensus_sub(0.01, 1e-3)} at 1 kHz, {consensus_sub(0.01, 1e-4)} at 10 kHz): "
           + ", ".join(f"({w}, {lags}) {results[(w, lags)][3] * 1e6:.3f} us/sample, "
                       f"{results[(w, lags)][3] / results[(w, lags)][2]:.2f}x tracked, "
                       f"FFT/ours {results[(w, lags)][1] / results[(w, lags)][3]:.0f}x"

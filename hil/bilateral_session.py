@@ -37,7 +37,7 @@ from hil.session import (
     RAMP_CYCLES,
     arming_figures,
     arming_hold_force,
-    make_estimator,
+    make_delay_estimator,
     open_drive,
     package_versions,
     prepare_realtime,
@@ -73,17 +73,7 @@ def _estimator(loaded: bl.LoadedBilateral):
     c = cfg.bilateral
     if c.compensation != "smith_adaptive" and not cfg.estimator.observe:
         return None
-    axis = replace(loaded.master, estimator=cfg.estimator)
-    est = make_estimator(axis)
-    e, ts = cfg.estimator, cfg.sample_time_s
-    if e.consensus_window > 0:
-        from estimator_cy._delay_estimator import ConsensusEstimator
-
-        second = make_estimator(replace(axis, sample_time_s=2 * ts, estimator=replace(
-            e, window_s=e.consensus_window * e.window_s)))
-        est = ConsensusEstimator(est, second, e.consensus_tol_s / ts,
-                                 max(1, int(round(e.consensus_persist_s / (ts * e.decimation)))), 2)
-    return est
+    return make_delay_estimator(replace(loaded.master, estimator=cfg.estimator))
 
 
 def open_axes(loaded: bl.LoadedBilateral) -> tuple:

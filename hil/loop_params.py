@@ -29,6 +29,8 @@ CONFIDENCE_HYSTERESIS = 0.1
 MIN_ESTIMATOR_WINDOW_CYCLES = 3
 #: a far correlation peak takes over the track after at least this many evaluations
 MIN_TRACK_SWITCH_EVALUATIONS = 1
+#: the consensus's second estimator resolves lags this finely within its agreement tolerance
+CONSENSUS_STEPS_PER_TOLERANCE = 10
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,3 +127,13 @@ def estimator_cycles(cfg) -> EstimatorCycles:
         track_switch_evaluations=max(MIN_TRACK_SWITCH_EVALUATIONS,
                                      cycles_of(e.track_switch_s, ts * e.decimation)),
     )
+
+
+def consensus_sub(tol_s: float, ts: float) -> int:
+    """Cycles averaged into one sample of the consensus's second estimator: at least 2 (pair
+    means), and as many as keep its lag step [cycles] a :data:`CONSENSUS_STEPS_PER_TOLERANCE`th
+    of the agreement tolerance ``tol_s`` [s] at the period ``ts`` [s]. At 1 kHz with the 10 ms
+    default that is 2 (pair means: a quarter of the first estimator's work per cycle); at
+    10 kHz, 10: its lags and its samples both 10x fewer, 1/100 of the work, at a lag step of
+    1 ms against the 10 ms it must agree within."""
+    return max(2, int(round(tol_s / ts)) // CONSENSUS_STEPS_PER_TOLERANCE)

@@ -33,7 +33,7 @@ from hil.clock import LockstepClock, RealtimeClock
 from hil.config import RunConfig
 from hil.inputs import CycleInputs
 from hil.link import build_link
-from hil.loop_params import estimator_cycles, loop_params
+from hil.loop_params import consensus_sub, estimator_cycles, loop_params
 from hil.recorder import Recorder
 
 log = logging.getLogger("hil.session")
@@ -99,6 +99,25 @@ def make_estimator(cfg: RunConfig):
         track_min_peak=e.track_min_peak,
         track_switch=n.track_switch_evaluations,
     )
+
+
+def make_delay_estimator(cfg: RunConfig):
+    """The run's delay estimator: :func:`make_estimator`, and with ``estimator.
+    consensus_window`` its jumps confirmed by a second estimator over that many windows, fed
+    means of :func:`hil.loop_params.consensus_sub` cycles."""
+    primary = make_estimator(cfg)
+    e, ts = cfg.estimator, cfg.sample_time_s
+    if e.consensus_window <= 0:
+        return primary
+    from dataclasses import replace
+
+    from estimator_cy._delay_estimator import ConsensusEstimator
+
+    sub = consensus_sub(e.consensus_tol_s, ts)
+    second = make_estimator(replace(cfg, sample_time_s=sub * ts, estimator=replace(
+        e, window_s=e.consensus_window * e.window_s)))
+    return ConsensusEstimator(primary, second, e.consensus_tol_s / ts,
+                              max(1, int(round(e.consensus_persist_s / (ts * e.decimation)))), sub)
 
 
 def package_versions() -> dict:
@@ -230,18 +249,7 @@ class Session:
                                   min(e.max_lag_s, c.history_s),
                                   age_window=estimator_cycles(cfg).window_cycles
                                   if e.feedback_age else 0)
-        self.estimator = make_estimator(cfg) if estimating else None
-        if self.estimator is not None and e.consensus_window > 0:
-            # jumps confirmed by a longer window, fed pair means (a quarter of the work)
-            from dataclasses import replace
-
-            from estimator_cy._delay_estimator import ConsensusEstimator
-
-            second = make_estimator(replace(cfg, sample_time_s=2 * ts, estimator=replace(
-                e, window_s=e.consensus_window * e.window_s)))
-            self.estimator = ConsensusEstimator(
-                self.estimator, second, e.consensus_tol_s / ts,
-                max(1, int(round(e.consensus_persist_s / (ts * e.decimation)))), 2)
+        self.estimator = make_delay_estimator(cfg) if estimating else None
         self.rec = np.full((min(n, RECORD_ROWS), len(ALL_COLUMNS)), np.nan)
         self.params = loop_params(cfg)
         self.core = LoopCore(self.robot, self.master, self.shaper, self.link.forward,

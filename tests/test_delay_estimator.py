@@ -718,3 +718,27 @@ def test_session_builds_the_consensus_estimator():
     assert res.outcome == "completed"
     s, _ = _run("thesis7-self-correcting-sine", "duration_s=0.1", "estimator.consensus_window=0")
     assert isinstance(s.estimator, DelayEstimator)
+
+
+def test_consensus_second_estimator_resolution_follows_the_tolerance():
+    """The second estimator is fed means of consensus_sub cycles: pair means at 1 kHz (the
+    10 ms tolerance is 10 cycles), ten at 10 kHz (a 1 ms lag step against 10 ms), so its cost
+    per cycle does not grow with the sampling rate; the session builds it so."""
+    from hil.config import load_config
+    from hil.loop_params import consensus_sub
+    from hil.scenarios import scenario_dir
+    from hil.session import Session
+
+    assert consensus_sub(0.01, 1e-3) == 2
+    assert consensus_sub(0.01, 1e-4) == 10
+    assert consensus_sub(0.01, 1e-5) == 100
+    assert consensus_sub(0.002, 1e-3) == 2  # never below pair means
+    path = scenario_dir() / "thesis7-self-correcting-sine.yaml"
+    for ts, sub in ((1e-3, 2), (1e-4, 10)):
+        cfg = load_config(path, [f"sample_time_s={ts}", "duration_s=1"])
+        est = Session(cfg).estimator
+        e = cfg.estimator
+        assert est.sub == sub
+        assert est.window == int(round(e.window_s / ts))
+        assert est.secondary.window == int(round(e.consensus_window * e.window_s / (sub * ts)))
+        assert est.tol == pytest.approx(e.consensus_tol_s / ts)

@@ -524,23 +524,31 @@ def _json_default(o: object) -> object:
     return str(o)
 
 
-def plot_bilateral(out_dir: str | Path) -> list[Path]:
-    """positions.png: master/slave positions, operator/felt/environment forces, the delay."""
+#: the columns bilateral.png draws
+PLOTTED = ("t", "x_h", "x_m", "x_s", "f_h", "f_hat_m", "f_env", "f_hat_s", "rtt_true", "rtt_est",
+           "delay_used")
+
+
+def plot_bilateral(out_dir: str | Path, warnings: list[str] | None = None) -> list[Path]:
+    """bilateral.png: master/slave positions, operator/felt/environment forces, the delay.
+
+    The recording is read as the single-axis plots read theirs (:func:`hil.recorder.
+    read_recording`: streamed, decimated to min/max buckets when long, damaged lines left out);
+    what could not be read is appended to ``warnings``; a recording with no readable rows
+    raises :class:`hil.recorder.RecordingError`."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(out_dir)
-    import warnings
+    from hil.plots import PLOT_ROWS
+    from hil.recorder import read_recording
 
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        # a damaged line (a process killed mid-write) is left out, with a warning
-        data = np.atleast_1d(np.genfromtxt(out / "samples.csv", delimiter=",", names=True,
-                                           invalid_raise=False))
-    for w in caught:
-        log.warning("%s: %s", out / "samples.csv", str(w.message).strip())
+    out = Path(out_dir)
+    rec = read_recording(out, columns=PLOTTED, max_rows=PLOT_ROWS, known=bl.COLUMNS)
+    if warnings is not None:
+        warnings.extend(rec.warnings)
+    data = rec.columns
     t = data["t"]
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     ax[0].plot(t, data["x_h"] * 1e3, "k:", label="operator intention x_h")

@@ -35,7 +35,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -290,11 +290,12 @@ def read_samples(run_dir: str | os.PathLike, columns=None,
 
 
 def read_recording(run_dir: str | os.PathLike, columns=None,
-                   max_rows: int | None = None) -> Recording:
+                   max_rows: int | None = None, known: Sequence[str] = ALL_COLUMNS) -> Recording:
     """Read ``samples.parquet`` or ``samples.csv`` (+ ``diagnostics.csv``) and ``run.json``.
 
     ``columns``: names to read (default all); ``max_rows``: decimate to at most about that
-    many rows (min/max buckets). Raises :class:`RecordingError` (naming the file) when no
+    many rows (min/max buckets); ``known``: the columns a header may hold (a bilateral
+    recording's are ``hil.bilateral.COLUMNS``). Raises :class:`RecordingError` (naming the file) when no
     samples can be read; rows that cannot be read in a file that otherwise can are left out
     with a warning.
     """
@@ -305,7 +306,7 @@ def read_recording(run_dir: str | os.PathLike, columns=None,
         cols, rows, bucket, cut = _read_parquet(run_dir / PARQUET, want, max_rows, warnings)
     elif (run_dir / SAMPLES).is_file():
         cols, rows, bucket, cut = _read_csv(run_dir / SAMPLES, want, max_rows, warnings,
-                                            required=True)
+                                            required=True, known=known)
         diag_path = run_dir / DIAGNOSTICS
         diag_want = None if want is None else want & set(EXTRA_COLUMNS)
         if diag_path.is_file() and (diag_want is None or diag_want):
@@ -456,7 +457,7 @@ def _coerce(arr, bad: list[int]):
 
 
 def _read_csv(path: Path, want, max_rows, warnings, *, required: bool, bucket: int | None = None,
-              coerce: bool = False):
+              coerce: bool = False, known: Sequence[str] = ALL_COLUMNS):
     """Stream one CSV recording file: (columns, rows, bucket, last line cut?).
 
     A value that is not a number stops the fast path; the file is then read again with
@@ -475,10 +476,10 @@ def _read_csv(path: Path, want, max_rows, warnings, *, required: bool, bucket: i
         if raw.translate(_PRINTABLE) != raw or b"\t" in raw:
             raise RecordingError(f"{path}:1: not a CSV header (binary data)")
         header = raw.decode("ascii").split(",")
-        unknown = [h for h in header if h not in ALL_COLUMNS]
+        unknown = [h for h in header if h not in known]
         if "t" not in header or unknown or len(set(header)) != len(header):
             raise RecordingError(f"{path}:1: not a recording header: {head[:end][:80]!r} "
-                                 f"(expected columns of {','.join(COLUMNS[:4])},...)")
+                                 f"(expected columns of {','.join(known[:4])},...)")
         complete = _complete_length(fh, size)
         cut = complete < size
         if cut and not coerce:
@@ -516,7 +517,7 @@ def _read_csv(path: Path, want, max_rows, warnings, *, required: bool, bucket: i
             msg = _arrow_message(exc, header)
             if "conversion error" in msg and not coerce:
                 return _read_csv(path, want, max_rows, warnings, required=required,
-                                 bucket=bucket, coerce=True)
+                                 bucket=bucket, coerce=True, known=known)
             if not dec.rows and not dec.carry:
                 raise RecordingError(f"{path}: {msg}") from None
             warnings.append(f"{path}: reading stopped after {dec.rows} rows: {msg}")

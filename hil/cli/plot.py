@@ -59,11 +59,15 @@ def _is_bilateral(samples: Path) -> bool:
 
 def _plot_bilateral(d: Path) -> int:
     from hil.bilateral_session import plot_bilateral
+    from hil.recorder import RecordingError
 
+    warnings: list[str] = []
     try:
-        files = plot_bilateral(d)
-    except (ValueError, OSError) as exc:  # numpy's reader: a damaged line names its number
-        raise BadInput(f"{d / 'samples.csv'}: {exc}") from None
+        files = plot_bilateral(d, warnings)
+    except RecordingError as exc:
+        raise BadInput(str(exc)) from None
+    for w in warnings:
+        eprint(f"warning: {w}")
     for f in files:
         print(f)
     return 0

@@ -237,25 +237,23 @@ def test_alias_bomb_full_size_refused_cli(capsys, write_file):
     assert code == 2 and "nodes" in error
 
 
+#: one mapping used twice through a YAML alias
+SHARED_ALIAS = """
+    plant: &p
+      bias_force_N: 1.2
+      viscous_Ns_per_m: 2.5
+    robot:
+      rfob: *p
+    """
+
+
 def test_small_aliases_still_work(write_file):
-    path = write_file("alias.yaml", """
-        plant: &p
-          bias_force_N: 1.2
-          viscous_Ns_per_m: 2.5
-        robot:
-          rfob: *p
-        """)
+    path = write_file("alias.yaml", SHARED_ALIAS)
     assert load_config(path).robot.rfob.bias_force_N == 1.2
 
 
 def test_set_below_an_alias_changes_that_key_only(write_file):
-    path = write_file("alias.yaml", """
-        plant: &p
-          bias_force_N: 1.2
-          viscous_Ns_per_m: 2.5
-        robot:
-          rfob: *p
-        """)
+    path = write_file("alias.yaml", SHARED_ALIAS)
     cfg = load_config(path, ["robot.rfob.viscous_Ns_per_m=3.0"])
     assert cfg.robot.rfob.viscous_Ns_per_m == 3.0 and cfg.plant.viscous_Ns_per_m == 2.5
 

@@ -547,7 +547,7 @@ class CanopenDrive(Cia402Drive):
         # an older SYNC too, so this cycle's values are not trusted as a fresh measurement
         backlog = self.stats["late_tpdo"] != late_before
         if self.sync_counter:
-            self._sync_count = self._sync_count % 240 + 1
+            self._sync_count = L.next_sync_counter(self._sync_count)
             sync = bytes((self._sync_count,))
         else:
             sync = b""
@@ -618,7 +618,7 @@ class CanopenDrive(Cia402Drive):
         if self._shared is not None:
             self._shared.skip(cycles)
             return
-        self._sync_count = (self._sync_count + cycles - 1) % 240 + 1 if self._sync_count else 0
+        self._sync_count = L.next_sync_counter(self._sync_count, cycles) if self._sync_count else 0
 
     def _close(self) -> None:
         try:

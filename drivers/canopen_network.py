@@ -254,7 +254,7 @@ class SharedCanopenBus:
         """``cycles`` cycle boundaries passed without a SYNC (real-time overrun): the counter
         advances once per gap (the nodes advance their plants over it)."""
         if not self._skipped and self._sync_count:
-            self._sync_count = (self._sync_count + cycles - 1) % 240 + 1
+            self._sync_count = L.next_sync_counter(self._sync_count, cycles)
         self._skipped = True
 
     def _owners(self, parts: list[CanopenDrive]) -> dict:
@@ -288,7 +288,7 @@ class SharedCanopenBus:
                     msg = bus.recv(0.0)
                 backlog = {d: d.stats["late_tpdo"] != late_before[d] for d in parts}
             if self.sync_counter:
-                self._sync_count = self._sync_count % 240 + 1
+                self._sync_count = L.next_sync_counter(self._sync_count)
                 sync = bytes((self._sync_count,))
             else:
                 sync = b""

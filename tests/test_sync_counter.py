@@ -42,3 +42,16 @@ def test_skipped_cycles_advance_the_servo_plant():
         drive.sample()
         # one normal period plus the 25 skipped, in one SYNC
         assert round((plant.t - steps0) / plant.ts) == 26
+
+
+def test_sync_counter_arithmetic_wraps_at_240():
+    """CiA 301: the counter runs 1..240; the master and the servo count with the same helpers."""
+    from drivers.protocol.cia301 import next_sync_counter, sync_counter_steps
+
+    assert next_sync_counter(1) == 2 and next_sync_counter(240) == 1
+    assert next_sync_counter(239, 3) == 2
+    assert sync_counter_steps(239, 2) == 3 and sync_counter_steps(5, 6) == 1
+    assert sync_counter_steps(7, 7) == 240  # a whole turn, never 0
+    for count in (1, 100, 240):
+        for steps in (1, 17, 240):
+            assert sync_counter_steps(count, next_sync_counter(count, steps)) == steps

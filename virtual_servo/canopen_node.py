@@ -274,7 +274,7 @@ class VirtualServoNode(DriveCoreView):
         if counter:
             last = self._sync_counter
             if last:
-                periods = (counter - last) % 240 or 240
+                periods = L.sync_counter_steps(last, counter)
             self._sync_counter = counter
         core = self._core
         core.sync_counter = counter

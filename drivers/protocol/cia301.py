@@ -56,6 +56,21 @@ def heartbeat_payload(nmt_state: int) -> bytes:
     return bytes((nmt_state & 0x7F,))
 
 
+#: the SYNC counter (CiA 301 0x1019) runs 1..this, then wraps to 1
+SYNC_COUNTER_MAX = 240
+
+
+def next_sync_counter(count: int, steps: int = 1) -> int:
+    """The SYNC counter ``steps`` SYNCs after ``count`` (1..240, wrapping to 1)."""
+    return (count + steps - 1) % SYNC_COUNTER_MAX + 1
+
+
+def sync_counter_steps(last: int, counter: int) -> int:
+    """SYNCs from the one that carried ``last`` to the one carrying ``counter`` (1..240): more
+    than 1 when the master skipped some."""
+    return (counter - last) % SYNC_COUNTER_MAX or SYNC_COUNTER_MAX
+
+
 # -- mappable objects --------------------------------------------------------------------
 #: (index, subindex) -> (struct format, bits, name [unit])
 OBJECTS: dict[tuple[int, int], tuple[str, int, str]] = {

@@ -29,12 +29,12 @@ from hil._csvfmt import format_into
 from hil.clock import RealtimeClock
 from hil.loop_params import estimator_cycles
 from hil.session import (
-    HOST_STALL_FACTOR,
     HOST_STALL_FRACTION,
     IN_TIME_FRACTION,
     LATENESS_CAPACITY,
     OUTCOME_EXIT,
     RAMP_CYCLES,
+    StaleWatchdog,
     arming_figures,
     arming_hold_force,
     make_delay_estimator,
@@ -226,8 +226,7 @@ class _Watched:
         self.role = role
         self.watchdog = watchdog_cycles
         self.pacer = pacer
-        self.stale = self.stale_host = 0
-        self.stale_total = self.stale_host_total = 0
+        self.watch = StaleWatchdog()
         self.last_force = 0.0  # last force commanded [N], for the ramp-down
 
     def __getattr__(self, name: str) -> Any:
@@ -242,20 +241,11 @@ class _Watched:
         except Exception as exc:  # named by role; the session stops both drives
             raise _failure(self.role, exc) from exc
         if fb.fresh:
-            self.stale = self.stale_host = 0
+            self.watch.fresh()
             return fb
-        if self.pacer.stalled:
-            self.stale_host += 1
-            self.stale_host_total += 1
-        else:
-            self.stale += 1
-            self.stale_total += 1
-        if self.stale >= self.watchdog:
-            raise AxisStop(self.role, f"watchdog: no fresh feedback for {self.stale} cycles")
-        if self.stale + self.stale_host >= HOST_STALL_FACTOR * self.watchdog:
-            raise AxisStop(self.role, f"watchdog: no fresh feedback for "
-                                      f"{self.stale + self.stale_host} cycles ({self.stale_host} "
-                                      f"of them right after stalls of this process)")
+        stop = self.watch.stale_cycle(self.pacer.stalled, self.watchdog)
+        if stop:
+            raise AxisStop(self.role, stop)
         return fb
 
     def command(self, force_N: float) -> float:
@@ -499,9 +489,10 @@ def _summary(loaded: bl.LoadedBilateral, loop: Any, rec: np.ndarray, outcome: st
     m["outcome"] = outcome
     timing: dict[str, Any] = {"clock": loaded.cfg.clock,
                               "missed_cycles": int(getattr(clock, "missed_cycles", 0)),
-                              "stale_cycles": {r: w.stale_total for r, w in watched.items()},
+                              "stale_cycles": {r: w.watch.stale_drive_total
+                                               for r, w in watched.items()},
                               "stale_cycles_after_host_stall":
-                                  {r: w.stale_host_total for r, w in watched.items()}}
+                                  {r: w.watch.stale_host_total for r, w in watched.items()}}
     if clock is not None and hasattr(clock, "summary"):
         timing.update({k: v for k, v in clock.summary().items() if k != "missed_cycles"})
     stats = {}

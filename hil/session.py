@@ -459,9 +459,9 @@ class Session:
                 lateness = clock.last_lateness_s
             fb = sample()
             if fb.fresh:
-                loop.stale = loop.stale_host = 0
+                loop.watch.fresh()
             else:
-                stop = self._watchdog(missed > 0 or lateness > host_slack, watchdog)
+                stop = loop.watch.stale_cycle(missed > 0 or lateness > host_slack, watchdog)
                 if stop:
                     return "safety_stop", stop
             loop.last_f = cycle(fb.position_m, fb.contact_force_N, fb.fresh, lateness)
@@ -503,7 +503,7 @@ class Session:
             f = drive.run_block(core, min(n, loop.flushed + flush_every))  # type: ignore[attr-defined]  # DirectDrive
             if core.k > k0:
                 loop.last_f = f
-                loop.stale = loop.stale_host = 0
+                loop.watch.fresh()
             k = core.k
             if core.stopped:
                 reason = STOP_REASONS.get(core.stop_code, "safety")
@@ -516,27 +516,6 @@ class Session:
             loop.flushed = k
             bar.update(k, core, recorder, None)
         return "completed", ""
-
-    def _watchdog(self, host_stalled: bool, watchdog: int) -> str:
-        """Count a cycle without fresh feedback; the stop reason once the watchdog trips.
-
-        Feedback missing right after this process itself stalled (a missed deadline, or woken
-        later than half a period) is the host's fault, not the drive's: such cycles count
-        apart, and only a run of them HOST_STALL_FACTOR times the watchdog stops the session.
-        """
-        loop = self._loop
-        if host_stalled:
-            loop.stale_host += 1
-            loop.stale_host_total += 1
-        else:
-            loop.stale += 1
-            loop.stale_drive_total += 1
-        if loop.stale >= watchdog:
-            return f"watchdog: no fresh feedback for {loop.stale} cycles"
-        if loop.stale + loop.stale_host >= HOST_STALL_FACTOR * watchdog:
-            return (f"watchdog: no fresh feedback for {loop.stale + loop.stale_host} cycles "
-                    f"({loop.stale_host} of them right after stalls of this process)")
-        return ""
 
     def _shutdown(self, last_f: float, outcome: str, clock=None) -> None:
         """Ramp the force to zero over RAMP_CYCLES cycles (on the clock, when interrupted and
@@ -567,8 +546,8 @@ class Session:
         est = stats.estimator()
         rfob = stats.reaction_force()
         timing = {"missed_cycles": int(getattr(clock, "missed_cycles", 0)),
-                  "stale_cycles_drive": self._loop.stale_drive_total,
-                  "stale_cycles_after_host_stall": self._loop.stale_host_total}
+                  "stale_cycles_drive": self._loop.watch.stale_drive_total,
+                  "stale_cycles_after_host_stall": self._loop.watch.stale_host_total}
         if cfg.clock == "realtime":
             timing.update(stats.lateness_summary())
         summary = self._header()
@@ -590,15 +569,46 @@ class Session:
 
 
 @dataclass
+class StaleWatchdog:
+    """The watchdog on stale feedback of one drive: ``stale_cycle`` for every cycle without
+    fresh feedback, ``fresh`` for one with. Feedback missing right after this process itself
+    stalled (a missed deadline, or woken later than half a period) is the host's fault, not
+    the drive's: such cycles count apart, and only a run of them HOST_STALL_FACTOR times the
+    watchdog stops the session."""
+
+    def __init__(self) -> None:
+        self.stale = 0  # consecutive cycles without fresh feedback, the drive's fault
+        self.stale_host = 0  # ... right after stalls of this process
+        self.stale_drive_total = 0
+        self.stale_host_total = 0
+
+    def fresh(self) -> None:
+        self.stale = self.stale_host = 0
+
+    def stale_cycle(self, host_stalled: bool, watchdog: int) -> str:
+        """Count a cycle without fresh feedback; the stop reason once the watchdog of
+        ``watchdog`` cycles trips, else ""."""
+        if host_stalled:
+            self.stale_host += 1
+            self.stale_host_total += 1
+        else:
+            self.stale += 1
+            self.stale_drive_total += 1
+        if self.stale >= watchdog:
+            return f"watchdog: no fresh feedback for {self.stale} cycles"
+        if self.stale + self.stale_host >= HOST_STALL_FACTOR * watchdog:
+            return (f"watchdog: no fresh feedback for {self.stale + self.stale_host} cycles "
+                    f"({self.stale_host} of them right after stalls of this process)")
+        return ""
+
+
 class _LoopState:
     """What the cycle loop carries between cycles and hands to the shutdown."""
 
-    last_f: float = 0.0  # last force commanded [N]
-    flushed: int = 0  # cycles written to the recording
-    stale: int = 0  # consecutive cycles without fresh feedback, the drive's fault
-    stale_host: int = 0  # ... right after stalls of this process
-    stale_drive_total: int = 0
-    stale_host_total: int = 0
+    def __init__(self) -> None:
+        self.last_f = 0.0  # last force commanded [N]
+        self.flushed = 0  # cycles written to the recording
+        self.watch = StaleWatchdog()
 
 
 class _Progress:

@@ -28,6 +28,7 @@ from hil.bilateral import COLUMNS, load_bilateral
 from hil.bilateral_session import run_bilateral
 from hil.cli.main import main
 from hil.scenarios import scenario_dir
+from hil.session import HOST_STALL_FACTOR
 from virtual_servo.direct import DirectDrive
 from virtual_servo.plant import plant_from_config
 from virtual_servo.serial_endpoint import SerialServo, TcpTransport
@@ -373,7 +374,7 @@ def test_stale_feedback_after_host_stalls_stops_only_after_four_watchdogs(tmp_pa
     dm, ds = pair(loaded, log, slave={"stale_from": 200})
     res = run_bilateral(loaded, tmp_path, drives=(dm, ds), clock=clock)
     assert res.outcome == "safety_stop" and res.failed_drive == "slave"
-    n = bs.HOST_STALL_FACTOR * watchdog
+    n = HOST_STALL_FACTOR * watchdog
     assert res.stop_reason == (f"slave drive: watchdog: no fresh feedback for {n} cycles ({n} "
                                f"of them right after stalls of this process)")
     assert rows_on_disk(tmp_path) == 200 + n - 1

@@ -33,7 +33,6 @@ from hil.session import (
     IN_TIME_FRACTION,
     LATENESS_CAPACITY,
     OUTCOME_EXIT,
-    RAMP_CYCLES,
     StaleWatchdog,
     arming_figures,
     arming_hold_force,
@@ -41,6 +40,7 @@ from hil.session import (
     open_drive,
     package_versions,
     prepare_realtime,
+    ramp_down,
 )
 
 log = logging.getLogger("hil.bilateral_session")
@@ -333,23 +333,6 @@ def _prepare_realtime(loaded: bl.LoadedBilateral, drives: dict) -> list[str]:
                             {role: drives[role] for role in ROLES})
 
 
-def _ramp_down(watched: dict, clock: Any) -> None:
-    """Interrupted with both drives still enabled: their last forces ramped to zero over
-    RAMP_CYCLES cycles (on the clock in real time), as the single-axis session does."""
-    if not all(w.drive.enabled for w in watched.values()) or \
-            all(w.last_force == 0.0 for w in watched.values()):
-        return
-    try:
-        for i in range(RAMP_CYCLES, 0, -1):
-            if clock is not None:
-                clock.wait()
-            for w in watched.values():
-                w.drive.sample()
-                w.drive.command(w.last_force * (i - 1) / RAMP_CYCLES)
-    except Exception as exc:  # noqa: BLE001 (the session is ending; both are disabled next)
-        log.warning("force ramp-down failed: %s", exc)
-
-
 def _stop_drives(drives: dict) -> None:
     """Disable both drives, then close both; a failure of one never skips the other."""
     for what in ("disable", "close"):
@@ -458,7 +441,8 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
 
                 restore()
             if outcome == "interrupted":
-                _ramp_down(watched, clock)
+                # both forces to zero over RAMP_CYCLES cycles, as the single-axis session does
+                ramp_down([(w.drive, w.last_force) for w in watched.values()], clock)
             _stop_drives(raw)
         if res is None:
             res = bl.BilateralResult(outcome, reason, loop.rows, loop.rec[:loop.rows])

@@ -521,15 +521,8 @@ class Session:
         """Ramp the force to zero over RAMP_CYCLES cycles (on the clock, when interrupted and
         the drive still answers), then disable and close."""
         drive = self.drive
-        try:
-            if drive.enabled and outcome == "interrupted" and last_f != 0.0:
-                for i in range(RAMP_CYCLES, 0, -1):
-                    if clock is not None:
-                        clock.wait()
-                    drive.sample()
-                    drive.command(last_f * (i - 1) / RAMP_CYCLES)
-        except Exception as exc:  # noqa: BLE001
-            log.warning("force ramp-down failed: %s", exc)
+        if outcome == "interrupted":
+            ramp_down([(drive, last_f)], clock)
         try:
             drive.disable()
         finally:
@@ -568,7 +561,24 @@ class Session:
         return dict(self.drive.link_stats())
 
 
-@dataclass
+def ramp_down(drives: list[tuple[Drive, float]], clock: Any = None) -> None:
+    """Interrupted with every drive still enabled: each drive's last force [N] ramped to zero
+    over RAMP_CYCLES cycles (on ``clock`` in real time), all drives in each cycle; nothing when
+    a drive is no longer enabled or every force is already zero. A failure ends the ramp (the
+    drives are disabled next)."""
+    if not all(d.enabled for d, _ in drives) or all(f == 0.0 for _, f in drives):
+        return
+    try:
+        for i in range(RAMP_CYCLES, 0, -1):
+            if clock is not None:
+                clock.wait()
+            for d, f in drives:
+                d.sample()
+                d.command(f * (i - 1) / RAMP_CYCLES)
+    except Exception as exc:  # noqa: BLE001 (the session is ending)
+        log.warning("force ramp-down failed: %s", exc)
+
+
 class StaleWatchdog:
     """The watchdog on stale feedback of one drive: ``stale_cycle`` for every cycle without
     fresh feedback, ``fresh`` for one with. Feedback missing right after this process itself

@@ -28,7 +28,7 @@ from hil.bilateral import COLUMNS, load_bilateral
 from hil.bilateral_session import run_bilateral
 from hil.cli.main import main
 from hil.scenarios import scenario_dir
-from hil.session import HOST_STALL_FACTOR
+from hil.session import HOST_STALL_FACTOR, RAMP_CYCLES
 from virtual_servo.direct import DirectDrive
 from virtual_servo.plant import plant_from_config
 from virtual_servo.serial_endpoint import SerialServo, TcpTransport
@@ -275,7 +275,7 @@ def test_sigint_during_the_cycles_interrupts_ramps_down_and_disables_both(tmp_pa
     assert rows_on_disk(tmp_path) == 401
     # both forces ramped to zero before the disable (RAMP_CYCLES cycles after the last row)
     for d in (dm, ds):
-        assert len(d.forces) == 401 + bs.RAMP_CYCLES and d.forces[-1] == 0.0
+        assert len(d.forces) == 401 + RAMP_CYCLES and d.forces[-1] == 0.0
     assert run_json(tmp_path)["outcome"] == "interrupted"
 
 

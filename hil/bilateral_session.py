@@ -34,7 +34,7 @@ from hil.session import (
     LATENESS_CAPACITY,
     OUTCOME_EXIT,
     StaleWatchdog,
-    arming_figures,
+    arm,
     arming_hold_force,
     make_delay_estimator,
     open_drive,
@@ -277,41 +277,12 @@ def _arm(loaded: bl.LoadedBilateral, drives: dict, check_signal) -> dict:
     needed = rt.arming_cycles
     if needed == 0 or all(d.kind == "direct" for d in drives.values()):
         return {"skipped": "arming_cycles = 0" if needed == 0 else "direct backend"}
-    budget = max(2 * needed, int(math.ceil(rt.arming_timeout_s / ts)))
-    limit = IN_TIME_FRACTION * ts
-    exchange = np.full(budget, np.nan)
-    hold = {"master": arming_hold_force(loaded.master, rt.arming_force),
-            "slave": arming_hold_force(loaded.slave, rt.arming_force)}
-    stale = dict.fromkeys(ROLES, 0)
-    clock = RealtimeClock(ts, rt.spin_margin_s, capacity=budget)
-    consecutive = best = late = host_missed = 0
-    i = 0
-    clock.start()
-    while i < budget and consecutive < needed:
-        check_signal()
-        host_missed += clock.wait()
-        t0 = time.perf_counter()
-        fresh = True
-        for role in ROLES:
-            d = drives[role]
-            try:
-                fb = d.sample()
-                d.command(hold[role](fb.position_m))
-            except Exception as exc:  # named by role; both drives stop
-                raise _failure(role, exc) from exc
-            if not fb.fresh:
-                stale[role] += 1
-                fresh = False
-        dt = time.perf_counter() - t0
-        exchange[i] = dt
-        i += 1
-        if not fresh or dt > limit:
-            late += fresh
-            consecutive = 0
-        else:
-            consecutive += 1
-            best = max(best, consecutive)
-    figures = arming_figures(exchange, i, needed, consecutive, best, late, stale, host_missed)
+    # a missed deadline is not told to the drives: the experiment stays the same, only later
+    figures = arm({role: (drives[role], arming_hold_force(axis, rt.arming_force))
+                   for role, axis in (("master", loaded.master), ("slave", loaded.slave))},
+                  rt, ts, check_signal, skip_missed=False, failure=_failure)
+    i, best, late = figures["cycles"], figures["best_consecutive"], figures["late_cycles"]
+    stale = figures["stale_cycles"]
     p99 = figures["exchange_p99_s"]
     figures["fastest_period_s"] = math.ceil(p99 / IN_TIME_FRACTION * 1e4) / 1e4 if i else None
     if not figures["passed"]:

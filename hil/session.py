@@ -17,7 +17,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -193,10 +193,58 @@ def arming_hold_force(axis_cfg: Any, mode: str):
     return lambda x: -(bias + ripple * math.sin(2.0 * math.pi * x / period))
 
 
-def arming_figures(exchange, i: int, needed: int, consecutive: int, best: int, late: int,
-                   stale: Any, host_missed: int) -> dict[str, Any]:
-    """The arming figures of ``i`` cycles whose exchange times [s] are ``exchange[:i]``
-    (without ``fastest_period_s`` and ``reason``, which the caller adds)."""
+def arm(drives: Mapping[str, tuple[Drive, Callable[[float], float]]], rt: Any, ts: float,
+        check_signal: Callable[[], None], *, skip_missed: bool,
+        failure: Callable[[str, BaseException], BaseException] | None = None) -> dict[str, Any]:
+    """Arming on the wall clock: every cycle each enabled drive (by role) is sampled and given
+    its hold force (a function of its position [m]), until all of them have answered
+    ``rt.arming_cycles`` consecutive cycles in time (fresh feedback from each, the exchanges
+    together within 80 % of the period ``ts`` [s]) or ``rt.arming_timeout_s`` has passed.
+    A deadline this process missed counts neither for nor against the drives; with
+    ``skip_missed`` the drives are told of the gap (``drive.skip``). ``failure(role, exc)``
+    turns an exception of one drive into the one raised.
+
+    Returns the figures (``passed``, ``cycles``, ..., ``stale_cycles`` by role, exchange
+    median/p99/max [s]); ``fastest_period_s`` and ``reason`` are the caller's to add."""
+    needed = rt.arming_cycles
+    budget = max(2 * needed, int(math.ceil(rt.arming_timeout_s / ts)))
+    limit = IN_TIME_FRACTION * ts
+    exchange = np.full(budget, np.nan)
+    stale = dict.fromkeys(drives, 0)
+    clock = RealtimeClock(ts, rt.spin_margin_s, capacity=budget)
+    consecutive = best = late = host_missed = 0
+    i = 0
+    clock.start()
+    while i < budget and consecutive < needed:
+        check_signal()
+        missed = clock.wait()
+        if missed:
+            host_missed += missed
+            if skip_missed:
+                for d, _ in drives.values():
+                    d.skip(missed)
+        t0 = time.perf_counter()
+        fresh = True
+        for role, (d, hold) in drives.items():
+            try:
+                fb = d.sample()
+                d.command(hold(fb.position_m))
+            except Exception as exc:
+                if failure is None:
+                    raise
+                raise failure(role, exc) from exc
+            if not fb.fresh:
+                stale[role] += 1
+                fresh = False
+        dt = time.perf_counter() - t0
+        exchange[i] = dt
+        i += 1
+        if not fresh or dt > limit:
+            late += fresh
+            consecutive = 0
+        else:
+            consecutive += 1
+            best = max(best, consecutive)
     ex = exchange[:i]
     return {"passed": consecutive >= needed, "cycles": i, "needed_consecutive": needed,
             "best_consecutive": best, "late_cycles": late, "stale_cycles": stale,
@@ -388,38 +436,10 @@ class Session:
         needed = cfg.realtime.arming_cycles
         if needed == 0 or drive.kind == "direct":
             return {"skipped": "arming_cycles = 0" if needed == 0 else "direct backend"}
-        budget = max(2 * needed, int(math.ceil(cfg.realtime.arming_timeout_s / ts)))
-        limit = IN_TIME_FRACTION * ts
-        exchange = np.full(budget, np.nan)
-        clock = RealtimeClock(ts, cfg.realtime.spin_margin_s, capacity=budget)
-        consecutive = best = late = stale = 0
-        host_missed = 0
-        hold = arming_hold_force(cfg, cfg.realtime.arming_force)
-        i = 0
-        clock.start()
-        while i < budget and consecutive < needed:
-            self._check_signal()
-            missed = clock.wait()
-            if missed:
-                # this process stalled, not the drive: neither counted for nor against it
-                host_missed += missed
-                drive.skip(missed)
-            t0 = time.perf_counter()
-            fb = drive.sample()
-            drive.command(hold(fb.position_m))
-            dt = time.perf_counter() - t0
-            exchange[i] = dt
-            i += 1
-            if not fb.fresh:
-                stale += 1
-                consecutive = 0
-            elif dt > limit:
-                late += 1
-                consecutive = 0
-            else:
-                consecutive += 1
-                best = max(best, consecutive)
-        figures = arming_figures(exchange, i, needed, consecutive, best, late, stale, host_missed)
+        figures = arm({"": (drive, arming_hold_force(cfg, cfg.realtime.arming_force))},
+                      cfg.realtime, ts, self._check_signal, skip_missed=True)
+        figures["stale_cycles"] = stale = figures["stale_cycles"][""]
+        i, best, late = figures["cycles"], figures["best_consecutive"], figures["late_cycles"]
         p99 = figures["exchange_p99_s"]
         fastest = math.ceil(p99 / IN_TIME_FRACTION * 1e4) / 1e4 if i else math.nan
         figures["fastest_period_s"] = fastest

@@ -294,6 +294,55 @@ def test_process_pool_survives_a_dying_worker_and_a_raising_task():
         pool.close()
 
 
+def times_ten(task):
+    return task * 10
+
+
+class _BreaksAtSubmit:
+    """A process pool executor whose ``submit`` raises BrokenProcessPool at its ``at``-th call,
+    as a real one does when it has noticed a dead worker between a wait and the next submit
+    (a race a busy host makes likely)."""
+
+    def __init__(self, real, at: int) -> None:
+        self.real, self.at, self.calls = real, at, 0
+
+    def submit(self, *args, **kwargs):
+        from concurrent.futures.process import BrokenProcessPool
+
+        self.calls += 1
+        if self.calls == self.at:
+            raise BrokenProcessPool("a child process terminated abruptly")
+        return self.real.submit(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
+
+@pytest.mark.parametrize("at", [2, 5, 8])
+def test_process_pool_takes_a_pool_broken_at_submit(at):
+    """A pool found broken by submit() (first parts or a refill): the tasks not yet run go
+    through the fresh-pool isolation like those of a pool found broken by a result; none is
+    lost or run twice."""
+
+    class Flaky(ProcessPool):
+        made = 0
+
+        def _fresh(self):
+            real = super()._fresh()
+            Flaky.made += 1
+            if Flaky.made == 1:
+                self._pool = _BreaksAtSubmit(real, at)
+            return self._pool
+
+    pool = Flaky(2)
+    try:
+        got = list(pool.run(times_ten, range(12), lambda t, why: ("lost", t, why)))
+        assert sorted(got) == [10 * t for t in range(12)]
+        assert Flaky.made >= 2  # the broken pool was replaced
+    finally:
+        pool.close()
+
+
 def test_dask_cluster_gives_the_same_table_as_the_process_pool(tmp_path):
     distributed = pytest.importorskip("distributed")
     from hil.sweep.engines import DaskCluster

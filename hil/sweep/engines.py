@@ -136,20 +136,35 @@ class ProcessPool:
         pool = self._pool or self._fresh()
         pending: dict = {}
         broken: deque = deque()
-        try:
-            for part in first:
+
+        def submit(part) -> bool:
+            # a worker that died since the last wait breaks the pool for submit() as well:
+            # the part then goes with the other tasks of the broken pool
+            try:
                 pending[pool.submit(apply_chunk, fn, part)] = part
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            except BrokenProcessPool:
+                broken.extend((t, 1) for t in part)
+                return False
+            return True
+
+        try:
+            for i, part in enumerate(first):
+                if not submit(part):  # the rest join the broken pool's tasks
+                    for rest in first[i + 1:]:
+                        broken.extend((t, 1) for t in rest)
+                    break
+            while pending or broken:
                 results = []
-                for fut in done:
-                    part = pending.pop(fut)
-                    try:
-                        results += fut.result()
-                    except BrokenProcessPool:
-                        broken.extend((t, 1) for t in part)
-                    except Exception as exc:  # noqa: BLE001 - e.g. a task that cannot pickle
-                        results += [lost(t, f"{type(exc).__name__}: {exc}") for t in part]
+                if pending:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        part = pending.pop(fut)
+                        try:
+                            results += fut.result()
+                        except BrokenProcessPool:
+                            broken.extend((t, 1) for t in part)
+                        except Exception as exc:  # noqa: BLE001 - e.g. a task that cannot pickle
+                            results += [lost(t, f"{type(exc).__name__}: {exc}") for t in part]
                 if broken:
                     for part in pending.values():
                         broken.extend((t, 1) for t in part)
@@ -158,11 +173,10 @@ class ProcessPool:
                     yield from self._isolate(fn, broken, lost)
                     pool = self._pool or self._fresh()
                 yield from results
-                while len(pending) < limit:
+                while len(pending) < limit and not broken:
                     part = take()
-                    if not part:
+                    if not part or not submit(part):
                         break
-                    pending[pool.submit(apply_chunk, fn, part)] = part
         finally:
             if pending:
                 self._kill()

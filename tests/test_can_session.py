@@ -169,6 +169,7 @@ def test_signal_during_realtime_run_against_servo_process_disables_the_drive(tmp
             time.sleep(0.05)
         assert proc.poll() is None, f"session ended before the signal: {proc.communicate()}"
         time.sleep(0.5)
+        rows_seen = max(0, (out / "samples.csv").read_bytes().count(b"\n") - 1)
         proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=20)
         state = state_by_sdo(port)
@@ -176,6 +177,8 @@ def test_signal_during_realtime_run_against_servo_process_disables_the_drive(tmp
     meta = json.loads((out / "run.json").read_text())
     assert meta["outcome"] == "interrupted"
     cols, _, truncated = read_samples(out)
-    assert not truncated and len(cols["t"]) == meta["metrics"]["cycles"] > 100
+    # Every cycle run is on disk, at least the rows seen before the signal (>=: the session
+    # may stop right at the flush that wrote them).
+    assert not truncated and len(cols["t"]) == meta["metrics"]["cycles"] >= rows_seen > 0
     assert meta["arming"]["passed"] is True
     assert state is State.SWITCH_ON_DISABLED

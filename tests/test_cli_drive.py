@@ -130,10 +130,13 @@ def test_session_ends_in_a_safety_stop_when_the_hub_servo_is_killed(tmp_path, ki
             env=dict(os.environ, PYTHONUNBUFFERED="1"))
         try:
             samples = out / "samples.csv"
+            rows_seen = 0  # data rows on disk when the kill is sent (the header not counted)
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline and proc.poll() is None:
-                if samples.exists() and samples.read_bytes().count(b"\n") > kill_after_rows:
-                    break
+                if samples.exists():
+                    rows_seen = max(0, samples.read_bytes().count(b"\n") - 1)
+                    if rows_seen >= kill_after_rows:
+                        break
                 time.sleep(0.02)
             servo.proc.send_signal(signal.SIGKILL)
             stdout, stderr = proc.communicate(timeout=60)
@@ -150,5 +153,10 @@ def test_session_ends_in_a_safety_stop_when_the_hub_servo_is_killed(tmp_path, ki
     assert reason.startswith(("bus_error", "drive_timeout", "watchdog")), reason
     from hil.recorder import read_samples
 
+    # The contract: the kill came after kill_after_rows rows were on disk, and every cycle the
+    # session ran is on disk, nothing truncated. The session may stop right at the flush that
+    # wrote the rows seen, so the rows on disk may equal the rows seen: >=, never >.
+    assert rows_seen >= kill_after_rows
     cols, meta2, truncated = read_samples(out)
-    assert not truncated and len(cols["t"]) == meta2["metrics"]["cycles"] > kill_after_rows
+    assert not truncated
+    assert len(cols["t"]) == meta2["metrics"]["cycles"] >= rows_seen

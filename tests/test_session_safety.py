@@ -104,10 +104,16 @@ def _start_realtime_run(tmp_path, duration="30"):
     raise AssertionError("real-time run did not start writing")
 
 
+def _rows_on_disk(out):
+    """Data rows of the streamed samples.csv now (complete lines, the header not counted)."""
+    return max(0, (out / "samples.csv").read_bytes().count(b"\n") - 1)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_during_realtime_run_interrupts_cleanly(tmp_path, sig):
     proc, out = _start_realtime_run(tmp_path)
     time.sleep(0.5)
+    rows_seen = _rows_on_disk(out)
     t_sig = time.monotonic()
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=20)
@@ -118,19 +124,22 @@ def test_signal_during_realtime_run_interrupts_cleanly(tmp_path, sig):
     assert signal.Signals(sig).name in meta["stop_reason"]
     cols, _, truncated = read_samples(out)
     assert not truncated
-    assert len(cols["t"]) == meta["metrics"]["cycles"] > 500
+    # Every cycle run is on disk, at least the rows seen before the signal (a count read from
+    # a streamed file: >=, the session may stop right at the flush that wrote them).
+    assert len(cols["t"]) == meta["metrics"]["cycles"] >= rows_seen > 0
 
 
 def test_sigkill_leaves_a_readable_recording_with_bounded_loss(tmp_path):
     proc, out = _start_realtime_run(tmp_path)
     time.sleep(1.0)
+    rows_seen = _rows_on_disk(out)
     proc.kill()
     t_kill = time.monotonic()
     proc.wait(timeout=10)
     cols, meta, truncated = read_samples(out)
     assert truncated and meta.get("outcome") == "running"
     t = cols["t"]
-    assert t.size > 1000 and np.all(np.diff(t) > 0)
+    assert t.size >= rows_seen > 0 and np.all(np.diff(t) > 0)
     started = meta["started_unix"]
     # the session ran for (kill time - start) of wall time; the recording covers all but at
     # most one flush interval (0.2 s) plus scheduling slack of that

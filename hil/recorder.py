@@ -10,7 +10,8 @@ Formats (``recording.format``):
   :data:`EXTRA_COLUMNS`), 9 significant digits, empty fields for NaN. A process killed with
   SIGKILL loses at most the rows of one flush interval.
 - ``parquet``: one ``samples.parquet`` with every column (:data:`ALL_COLUMNS`, float64, exact,
-  byte-stream split + zstd, about 3x smaller than the CSV pair), written through
+  byte-stream split + zstd, about 3x smaller than the CSV pair; each field's metadata holds
+  its ``unit`` and ``description`` from :mod:`hil.columns`), written through
   ``pyarrow.parquet.ParquetWriter`` as the run goes, in row groups of
   :data:`PARQUET_ROW_GROUP` rows. Any stop the session handles (completion, safety stop,
   Ctrl-C, SIGTERM, an error) closes it. A process killed outright leaves the file without its
@@ -43,6 +44,7 @@ import numpy as np
 
 from hil._csvfmt import format_into
 from hil._cycle import ALL_COLUMNS, COLUMNS, EXTRA_COLUMNS
+from hil.columns import parquet_metadata
 
 SAMPLES = "samples.csv"
 DIAGNOSTICS = "diagnostics.csv"
@@ -135,7 +137,9 @@ class _ParquetSink:
         import pyarrow.parquet as pq
 
         self.pa = pa
-        self.schema = pa.schema([(name, pa.float64()) for name in ALL_COLUMNS])
+        # each field carries its unit and meaning (hil.columns, docs/recording.md)
+        self.schema = pa.schema([pa.field(name, pa.float64(), metadata=parquet_metadata(name))
+                                 for name in ALL_COLUMNS])
         # byte-stream split + zstd: 3x smaller than the CSV files, and exact
         self.writer = pq.ParquetWriter(out_dir / PARQUET, self.schema, compression="zstd",
                                        use_dictionary=False, use_byte_stream_split=True)

@@ -476,46 +476,27 @@ PLOTTED = ("t", "x_h", "x_m", "x_s", "f_h", "f_hat_m", "f_env", "f_hat_s", "rtt_
 
 
 def plot_bilateral(out_dir: str | Path, warnings: list[str] | None = None) -> list[Path]:
-    """bilateral.png: master/slave positions, operator/felt/environment forces, the delay.
+    """bilateral.png: master/slave positions, operator/felt/environment forces, the delay [ms].
 
     The recording is read as the single-axis plots read theirs (:func:`hil.recorder.
     read_recording`: streamed, decimated to min/max buckets when long, damaged lines left out);
     what could not be read is appended to ``warnings``; a recording with no readable rows
-    raises :class:`hil.recorder.RecordingError`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    raises :class:`hil.recorder.RecordingError`. Drawn as the single-axis plots are
+    (:mod:`hil.plots`): each true force a thin line over the wide translucent band of its
+    estimate, the time before the first feedback and the first estimate shaded."""
     import matplotlib.pyplot as plt
 
-    from hil.plots import PLOT_ROWS
+    from hil.plots import PLOT_ROWS, bilateral_figure
     from hil.recorder import read_recording
 
     out = Path(out_dir)
     rec = read_recording(out, columns=PLOTTED, max_rows=PLOT_ROWS, known=bl.COLUMNS)
     if warnings is not None:
         warnings.extend(rec.warnings)
-    data = rec.columns
-    t = data["t"]
-    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    ax[0].plot(t, data["x_h"] * 1e3, "k:", label="operator intention x_h")
-    ax[0].plot(t, data["x_m"] * 1e3, label="master x_m")
-    ax[0].plot(t, data["x_s"] * 1e3, label="slave x_s")
-    ax[0].set_ylabel("position [mm]")
-    ax[1].plot(t, data["f_h"], "k:", label="operator f_h")
-    ax[1].plot(t, -data["f_hat_m"], label="felt -f̂_m")
-    ax[1].plot(t, -data["f_env"], label="environment -f_env (true)")
-    ax[1].plot(t, data["f_hat_s"], "--", label="environment f̂_s (RFOB)")
-    ax[1].set_ylabel("force [N]")
-    ax[2].plot(t, data["rtt_true"], label="round trip (true)")
-    ax[2].plot(t, data["rtt_est"], ".", ms=1, label="estimate")
-    ax[2].plot(t, data["delay_used"], label="used by the predictor")
-    ax[2].set_ylabel("delay [s]")
-    ax[2].set_xlabel("t [s]")
-    for a in ax:
-        a.grid(True, alpha=0.3)
-        a.legend(loc="best", fontsize=7)
-    fig.tight_layout()
+    fig = bilateral_figure(rec, out)
     path = out / "bilateral.png"
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    try:
+        fig.savefig(path, dpi=90)
+    finally:
+        plt.close(fig)
     return [path]

@@ -408,50 +408,82 @@ def fit(data: dict[str, np.ndarray], ts: float, opts: IdentifyOptions):
 
 
 # -- output -----------------------------------------------------------------------------------
-def plot_fits(fits: dict, out_dir: Path) -> list[Path]:
-    """bias.png, friction.png, mass.png in ``out_dir``."""
+#: identification plots: the data (measured, with the identified other terms removed) on top,
+#: in small translucent points, the fitted model beneath as a line
+DATA_STYLE: dict[str, Any] = {"marker": ".", "linestyle": "none", "markersize": 2.5,
+                              "alpha": 0.25, "zorder": 3, "rasterized": True}
+FIT_STYLE: dict[str, Any] = {"color": "black", "linewidth": 1.6, "zorder": 2}
+
+
+def fit_figures(fits: dict) -> list[tuple[str, object]]:
+    """(file name, matplotlib figure) of bias.png, friction.png and mass.png: the measured
+    points over the fitted model; the caller saves and closes them."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    files = []
+    out: list[tuple[str, object]] = []
 
-    def save(fig, ax, name: str) -> None:
-        ax.legend(loc="best")
-        files.append(out_dir / name)
-        fig.savefig(files[-1], dpi=110)
-        plt.close(fig)
+    def done(fig, ax, name: str, markerscale: float = 4.0) -> None:
+        ax.grid(True, alpha=0.3)
+        # below the axes: a legend never hides the data
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, fontsize=8,
+                  markerscale=markerscale, frameon=False)
+        fig.tight_layout()
+        out.append((name, fig))
 
     th = fits["theta_s"]
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
     x, fb, v = fits["x"], fits["f_bias"], fits["v"]
-    ax.plot(x[v > 0] * 1e3, -fb[v > 0], ",", alpha=0.4, label="sweeps, +v (friction removed)")
-    ax.plot(x[v < 0] * 1e3, -fb[v < 0], ",", alpha=0.4, label="sweeps, -v (friction removed)")
     xx = np.linspace(x.min(), x.max(), 500)
     p = fits["period"]
     model = -(th[0] + th[1] * np.sin(2 * math.pi * xx / p) + th[2] * np.cos(2 * math.pi * xx / p))
-    ax.plot(xx * 1e3, model, "k-", label="fit: bias(x)")
+    ax.plot(xx * 1e3, model, label="fit: bias(x)", **FIT_STYLE)
+    ax.plot(x[v > 0] * 1e3, -fb[v > 0], color="C0", label="measured, sweeps at +v "
+            "(mass and friction removed)", **DATA_STYLE)
+    ax.plot(x[v < 0] * 1e3, -fb[v < 0], color="C1", label="measured, sweeps at -v "
+            "(mass and friction removed)", **DATA_STYLE)
     ax.set(xlabel="position [mm]", ylabel="bias force [N]", title="Magnet bias force")
-    save(fig, ax, "bias.png")
+    done(fig, ax, "bias.png")
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
     segs = np.array(fits["segments"])
-    ax.plot(segs[:, 0], segs[:, 1], "o", label="sweep means (bias removed)")
-    vv = np.linspace(segs[:, 0].min(), segs[:, 0].max(), 200)
-    ax.plot(vv, th[3] * vv + th[4] * np.sign(vv), "k-",
-            label=f"fit: {th[3]:.3g} v + {th[4]:.3g} sgn(v)")
+    sign = "-" if th[4] < 0 else "+"
+    label = f"fit: {th[3]:.3g} N s/m * v {sign} {abs(th[4]):.3g} N * sgn(v)"
+    for side, lo, hi in ((-1.0, segs[:, 0].min(), 0.0), (1.0, 0.0, segs[:, 0].max())):
+        if lo < hi:  # each sign of v on its own: the step at v = 0 is no data
+            vv = np.linspace(lo, hi, 100)
+            ax.plot(vv, th[3] * vv + th[4] * side, label=label, **FIT_STYLE)
+            label = "_"
+    ax.plot(segs[:, 0], segs[:, 1], "o", color="C0", markersize=6, markeredgecolor="white",
+            zorder=3, label="measured: mean of each sweep (mass and bias removed)")
     ax.set(xlabel="velocity [m/s]", ylabel="friction force [N]", title="Friction")
-    save(fig, ax, "friction.png")
+    done(fig, ax, "friction.png", markerscale=1.0)
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
     a, y = fits["a_exc"], fits["y_exc"]
-    ax.plot(a, y, ",", alpha=0.5, label="excitation (bias and friction removed)")
     aa = np.linspace(a.min(), a.max(), 10)
-    ax.plot(aa, fits["mass"] * aa, "k-", label=f"fit: M = {fits['mass']:.4g} kg")
+    ax.plot(aa, fits["mass"] * aa, label=f"fit: M = {fits['mass']:.4g} kg", **FIT_STYLE)
+    ax.plot(a, y, color="C0", label="measured, excitation (bias and friction removed)",
+            **DATA_STYLE)
     ax.set(xlabel="acceleration [m/s^2]", ylabel="force [N]", title="Moving mass")
-    save(fig, ax, "mass.png")
+    done(fig, ax, "mass.png")
+    return out
+
+
+def plot_fits(fits: dict, out_dir: Path) -> list[Path]:
+    """bias.png, friction.png, mass.png in ``out_dir``."""
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    for name, fig in fit_figures(fits):
+        files.append(out_dir / name)
+        try:
+            fig.savefig(files[-1])  # type: ignore[attr-defined]
+        finally:
+            plt.close(fig)  # type: ignore[arg-type]
     return files
 
 

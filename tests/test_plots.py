@@ -4,6 +4,8 @@ heatmaps with a mark on every cell that did not complete; ``hil plot`` on a dama
 recording names the bilateral header."""
 from __future__ import annotations
 
+import math
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -18,6 +20,7 @@ from hil.bilateral import load_bilateral
 from hil.bilateral_session import run_bilateral
 from hil.cli.main import main
 from hil.config import load_config
+from hil.identify import fit_figures
 from hil.recorder import read_recording
 from hil.scenarios import scenario_dir
 from hil.session import Session
@@ -124,3 +127,33 @@ def test_bilateral_plot_has_a_title_ms_and_the_true_forces_over_their_estimates(
         plt.close(fig)
     assert main(["plot", str(tmp_path)]) == 0
     assert (tmp_path / "bilateral.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def _fits() -> dict:
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-0.03, 0.03, 4000)
+    v = np.where(rng.uniform(size=x.size) > 0.5, 0.05, -0.05)
+    th = np.array([-1.5, -0.3, 0.0, 2.0, 0.3])
+    bias = -(th[0] + th[1] * np.sin(2 * math.pi * x / 0.02))
+    a = rng.uniform(-2, 2, 3000)
+    return {"x": x, "v": v, "f_bias": -(bias + rng.normal(0, 0.01, x.size)), "period": 0.02,
+            "theta_s": th, "segments": [(s, 2.0 * s + 0.3 * np.sign(s)) for s in
+                                        (-0.2, -0.1, -0.05, 0.05, 0.1, 0.2)],
+            "a_exc": a, "y_exc": 0.5 * a + rng.normal(0, 0.01, a.size), "mass": 0.5}
+
+
+def test_identification_points_are_drawn_over_the_fits():
+    figs = dict(fit_figures(_fits()))
+    try:
+        assert set(figs) == {"bias.png", "friction.png", "mass.png"}
+        for name, fig in figs.items():
+            ax = fig.axes[0]
+            fit = [ln for ln in ax.get_lines() if ln.get_label().startswith("fit")]
+            data = [ln for ln in ax.get_lines() if ln.get_label().startswith("measured")]
+            assert fit and data, name
+            for d in data:
+                assert d.get_marker() not in (",", "None", None, "") and d.get_markersize() >= 2
+                assert d.get_zorder() > max(f.get_zorder() for f in fit), name
+    finally:
+        for fig in figs.values():
+            plt.close(fig)

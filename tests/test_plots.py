@@ -24,6 +24,8 @@ from hil.identify import fit_figures
 from hil.recorder import read_recording
 from hil.scenarios import scenario_dir
 from hil.session import Session
+from hil.sweep import plots as sweep_plots
+from hil.sweep.spec import PlotSpec
 
 SCENARIOS = scenario_dir()
 
@@ -157,3 +159,35 @@ def test_identification_points_are_drawn_over_the_fits():
     finally:
         for fig in figs.values():
             plt.close(fig)
+
+
+def test_heatmap_marks_every_cell_that_did_not_complete():
+    xs, ys = ["a", "b", "c", "d"], ["p", "q", "r"]
+    # (aggregate, points, not completed): fully stopped, partly stopped, fine, no value
+    agg = {}
+    for i, y in enumerate(ys):
+        for j, x in enumerate(xs):
+            k = (i * len(xs) + j) % 4
+            agg[(x, y)] = [(None, 3, 3), (0.002, 3, 1), (0.001 * (1 + j), 3, 0), (None, 3, 0)][k]
+    stopped = sum(1 for v in agg.values() if v[2])
+    spec = PlotSpec("metrics.tracking_rms_shifted_m", "delay", "compensation")
+    plt_, fig = sweep_plots._heatmap_figure(agg, xs, ys, spec, spec.metric, 1e3, "mm")
+    try:
+        ax = fig.axes[0]
+        marks = [p for p in ax.patches if p.get_gid() == sweep_plots.STOPPED_GID]
+        assert len(marks) == stopped == 6
+        texts = [t.get_text() for t in ax.texts]
+        assert sum("✕" in t for t in texts) == stopped
+        assert texts.count("-") == sum(1 for v in agg.values() if v[0] is None and not v[2])
+        assert min(t.get_fontsize() for t in ax.get_xticklabels()) >= 9
+        # a log colour bar with more than its decades labelled
+        cbar = fig.axes[1]
+        labelled = [t.get_text() for t in cbar.get_yticklabels() if t.get_text()]
+        assert len(labelled) >= 2, labelled
+    finally:
+        plt_.close(fig)
+
+
+def test_heatmap_text_contrasts_with_its_cell():
+    assert sweep_plots._text_colour((0.27, 0.0, 0.33, 1.0)) == "white"  # viridis' dark end
+    assert sweep_plots._text_colour((0.99, 0.91, 0.14, 1.0)) == "black"  # its bright end

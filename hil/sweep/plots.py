@@ -3,7 +3,8 @@
 A heatmap shows one metric over two axes (the cell: the median, or another aggregate, over
 the points that share the two labels, such as seeds); a line plot shows it along a numeric
 axis, one line per value of the second axis. Cells and points where a session did not
-complete (a safety stop: unstable; or an error) are marked with a red cross and the count.
+complete (a safety stop: unstable; or an error) are marked with a red cross and the count
+(a heatmap frames every such cell in red).
 Metrics in metres are shown in mm, in seconds in ms.
 """
 from __future__ import annotations
@@ -166,9 +167,29 @@ def _figure(width: float, height: float):
     return plt, plt.subplots(figsize=(width, height), dpi=110)
 
 
+#: the gid of the patch that marks a cell with points that did not complete
+STOPPED_GID = "stopped"
+
+
 def _heatmap(target, agg, xs, ys, p, metric, factor, unit) -> None:
+    plt, fig = _heatmap_figure(agg, xs, ys, p, metric, factor, unit)
+    fig.savefig(target)
+    plt.close(fig)
+
+
+def _text_colour(rgba) -> str:
+    """Black or white, whichever reads better on ``rgba`` (relative luminance)."""
+    r, g, b = rgba[:3]
+    return "black" if 0.2126 * r + 0.7152 * g + 0.0722 * b > 0.45 else "white"
+
+
+def _heatmap_figure(agg, xs, ys, p, metric, factor, unit):
+    """(pyplot, figure) of one heatmap: each cell's aggregate in colour and as text; a cell
+    with points that did not complete framed in red (gid :data:`STOPPED_GID`) with ✕k/n,
+    filled grey when none completed; a completed cell whose metric has no value shows -."""
     import numpy as np
     from matplotlib.colors import LogNorm, Normalize
+    from matplotlib.ticker import FuncFormatter, LogLocator
 
     grid = np.full((len(ys), len(xs)), np.nan)
     for i, y in enumerate(ys):
@@ -176,39 +197,53 @@ def _heatmap(target, agg, xs, ys, p, metric, factor, unit) -> None:
             v = agg.get((x, y), (None, 0, 0))[0]
             if v is not None:
                 grid[i, j] = v * factor
-    plt, (fig, ax) = _figure(max(6.0, 0.9 * len(xs) + 2.5), max(3.0, 0.55 * len(ys) + 1.8))
+    plt, (fig, ax) = _figure(max(6.5, 1.0 * len(xs) + 3.0), max(3.2, 0.62 * len(ys) + 2.0))
     finite = grid[np.isfinite(grid)]
     positive = finite[finite > 0]
-    if p.log and positive.size and positive.min() < positive.max():
+    # no value: white (a cell that did not complete is filled grey below)
+    cmap = plt.get_cmap("viridis").with_extremes(bad="white")
+    log = bool(p.log and positive.size and positive.min() < positive.max())
+    if log:
         norm: Normalize = LogNorm(vmin=positive.min(), vmax=positive.max())
         shown = np.where(grid > 0, grid, np.nan)
     else:
         norm = Normalize(vmin=finite.min() if finite.size else 0, vmax=finite.max()
                          if finite.size else 1)
         shown = grid
-    im = ax.imshow(shown, aspect="auto", cmap="viridis", norm=norm)
-    ax.set_xticks(range(len(xs)), [str(x) for x in xs], rotation=35, ha="right", fontsize=8)
-    ax.set_yticks(range(len(ys)), [str(y) for y in ys], fontsize=8)
-    ax.set_xlabel(p.x)
-    ax.set_ylabel(p.y)
+    im = ax.imshow(shown, aspect="auto", cmap=cmap, norm=norm)
+    ax.set_xticks(range(len(xs)), [str(x) for x in xs], rotation=30, ha="right",
+                  rotation_mode="anchor", fontsize=9)
+    ax.set_yticks(range(len(ys)), [str(y) for y in ys], fontsize=9)
+    ax.set_xlabel(p.x, fontsize=10)
+    ax.set_ylabel(p.y, fontsize=10)
     for i, y in enumerate(ys):
         for j, x in enumerate(xs):
             v, n, bad = agg.get((x, y), (None, 0, 0))
             text = _fmt(v, factor) if v is not None else ""
+            colour = _text_colour(cmap(norm(shown[i, j]))) if np.isfinite(shown[i, j]) \
+                else "black"
+            if n and not bad and v is None:
+                text, colour = "-", "0.5"  # completed, but the metric has no value
             if bad:
                 text += ("\n" if text else "") + f"✕{bad}/{n}"
-                ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, ec="red",
-                                           lw=1.5))
-            bright = v is not None and v > 0 and float(norm(v * factor)) > 0.65
-            ax.text(j, i, text, ha="center", va="center", fontsize=7,
-                    color="red" if bad else ("black" if bright else "white"))
+                ax.add_patch(plt.Rectangle((j - 0.46, i - 0.46), 0.92, 0.92,
+                                           fill=v is None, fc="0.85", ec="red", lw=2.0,
+                                           gid=STOPPED_GID, zorder=3))
+                if v is None:
+                    colour = "#b00000"
+            ax.text(j, i, text, ha="center", va="center", fontsize=8, color=colour,
+                    fontweight="bold" if bad and v is None else "normal", zorder=4)
     cb = fig.colorbar(im, ax=ax)
+    if log:
+        # labelled 1-2-5 ticks: a log colour bar with two decades labelled is unreadable
+        cb.locator = LogLocator(subs=(1.0, 2.0, 5.0))
+        cb.formatter = FuncFormatter(lambda val, _pos: f"{val:g}")
+        cb.update_ticks()
     cb.set_label(f"{p.aggregate} {metric.split('.')[-1]}" + (f" [{unit}]" if unit else ""))
     ax.set_title(f"{metric} ({p.aggregate}" + (f"; {_subtitle(p)}" if p.where else "")
-                 + "); red ✕: did not complete", fontsize=9)
+                 + "); red frame ✕k/n: k of n runs did not complete", fontsize=9)
     fig.tight_layout()
-    fig.savefig(target)
-    plt.close(fig)
+    return plt, fig
 
 
 def _lines(target, agg, xs, ys, p, metric, factor, unit) -> None:

@@ -191,3 +191,21 @@ def test_heatmap_marks_every_cell_that_did_not_complete():
 def test_heatmap_text_contrasts_with_its_cell():
     assert sweep_plots._text_colour((0.27, 0.0, 0.33, 1.0)) == "white"  # viridis' dark end
     assert sweep_plots._text_colour((0.99, 0.91, 0.14, 1.0)) == "black"  # its bright end
+
+
+@pytest.mark.parametrize("run_json", ["keep", "damaged"])
+def test_hil_plot_on_a_damaged_bilateral_recording_names_the_bilateral_header(
+        tmp_path, capsys, run_json):
+    loaded = load_bilateral(SCENARIOS / "bilateral1-no-delay.yaml", ["duration_s=0.2"])
+    run_bilateral(loaded, tmp_path)
+    samples = tmp_path / "samples.csv"
+    lines = samples.read_text().splitlines(keepends=True)
+    lines[0] = lines[0].replace("f_h,", "f?h,").replace("u_m", "u#m")
+    samples.write_text("".join(lines))
+    if run_json == "damaged":
+        (tmp_path / "run.json").write_text("{not json")
+    code = main(["plot", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "t,x_h,f_h,x_m" in err and "bilateral" in err, err
+    assert "x_ref" not in err and "Traceback" not in err, err

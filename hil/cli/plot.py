@@ -26,7 +26,7 @@ def run(args) -> int:
         raise BadInput(f"{d}: not a directory")
     if not ((d / SAMPLES).is_file() or (d / PARQUET).is_file()):
         raise BadInput(f"{d}: no {SAMPLES} or {PARQUET} (not a recording directory)")
-    if _is_bilateral(d / SAMPLES):
+    if _is_bilateral(d):
         return _plot_bilateral(d)
     warnings: list[str] = []
     try:
@@ -45,16 +45,33 @@ def run(args) -> int:
     return 0
 
 
-def _is_bilateral(samples: Path) -> bool:
-    """Whether ``samples`` starts with the bilateral header (docs/bilateral.md)."""
-    from hil.bilateral import COLUMNS
+def _is_bilateral(d: Path) -> bool:
+    """Whether ``d`` holds a bilateral recording (docs/bilateral.md): its run.json says
+    ``kind: bilateral``, or the first line of samples.csv names more bilateral-only columns
+    than single-axis-only ones (a damaged header still says which kind it was)."""
+    import json
+
+    from hil.bilateral import COLUMNS as BILATERAL
+    from hil.recorder import ALL_COLUMNS as SINGLE
+    from hil.recorder import RUN_JSON, SAMPLES
 
     try:
-        with open(samples, "rb") as fh:
+        meta = json.loads((d / RUN_JSON).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        meta = None
+    if isinstance(meta, dict):
+        if meta.get("kind") == "bilateral":
+            return True
+        if meta.get("columns") == list(SINGLE):  # a single-axis run.json lists its columns
+            return False
+    try:
+        with open(d / SAMPLES, "rb") as fh:
             first = fh.readline(4096)
     except OSError:
         return False
-    return first.rstrip(b"\r\n") == ",".join(COLUMNS).encode()
+    names = set(first.decode("ascii", "replace").rstrip("\r\n").split(","))
+    only_bilateral, only_single = set(BILATERAL) - set(SINGLE), set(SINGLE) - set(BILATERAL)
+    return len(names & only_bilateral) > len(names & only_single)
 
 
 def _plot_bilateral(d: Path) -> int:
@@ -65,7 +82,10 @@ def _plot_bilateral(d: Path) -> int:
     try:
         files = plot_bilateral(d, warnings)
     except RecordingError as exc:
-        raise BadInput(str(exc)) from None
+        raise BadInput(f"{exc} [a bilateral recording: its header is in docs/recording.md]"
+                       ) from None
+    except OSError as exc:
+        raise BadInput(f"{d}: {exc.strerror or exc}: {exc.filename or ''}") from None
     for w in warnings:
         eprint(f"warning: {w}")
     for f in files:

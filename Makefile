@@ -63,7 +63,8 @@ bench: build
 
 # The results matrix (README "Results", docs/sweeps.md): every compensation against every kind
 # of round trip, run afresh on the local process pool; its summary and headline plot are
-# copied to docs/results/.
+# copied to docs/results/, and README's table is made from that summary
+# (tests/test_results_matrix.py fails when they drift from each other or from the code).
 MATRIX_SPEC := configs/sweeps/compensation-vs-delay.yaml
 MATRIX_OUT ?= runs/matrix
 matrix: build
@@ -72,6 +73,7 @@ matrix: build
 	cp $(MATRIX_OUT)/summary.md docs/results/compensation-vs-delay.md
 	cp $(MATRIX_OUT)/plots/tracking_rms_shifted_m-delay-compensation-link_jitter_s-0_0.png \
 	   docs/results/compensation-vs-delay.png
+	$(BIN)/python tools/results_matrix.py readme
 
 clean:
 	rm -rf build runs $(VENV) *.egg-info

@@ -98,7 +98,7 @@ def _reasons(t: np.ndarray, t0: float, t1: float, reason: np.ndarray | None,
     if reason is None or reason.size != t.size or not names:
         return ""
     codes = reason[(t >= t0) & (t < t1)]
-    codes = codes[np.isfinite(codes)].astype(int)
+    codes = codes[(codes >= 0) & (codes <= max(names))].astype(int)  # NaN, damage: left out
     seen = dict.fromkeys(int(c) for c in codes)
     return ", ".join(names[c] for c in seen if c in names and names[c] != "ok")
 

@@ -90,3 +90,11 @@ def test_a_bilateral_recording_s_columns_are_documented(tmp_path):
     for name in _header(tmp_path / "samples.csv"):
         c = colmod.column(name, "bilateral")
         assert f"| `{name}` | {c.unit} |" in section, name
+
+
+def test_the_headers_quoted_in_the_readme_and_bilateral_md_are_the_recorded_ones():
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert f"`{','.join(COLUMNS)}`" in readme
+    text = (ROOT / "docs" / "bilateral.md").read_text(encoding="utf-8")
+    quoted = text[text.index("    t,x_h,"):].split("\n\n")[0]
+    assert "".join(quoted.split()) == ",".join(bilateral.COLUMNS)

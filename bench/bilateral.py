@@ -82,11 +82,13 @@ def main() -> int:
     print("no compensation vs self-correcting Smith at the same gains (stiff contact)")
     print(table(rows, ["case", "uncompensated outcome", "force err ratio", "target >= 3 or unstable"]))
     print()
-    rel = fc["force_error_rel_peak"]
+    rel = fc["contact_force_error_rel"]
     ok = o_fc == "completed" and rel is not None and rel <= 0.05
     ok_all &= ok
-    print(f"remote force control, self-correcting Smith: force error rms / reference "
-          f"{rel:.3f} (target <= 0.05): {verdict(ok)}")
+    print(f"remote force control, self-correcting Smith: true contact force error rms from the "
+          f"ramp's end / set-point {rel:.3f} (target <= 0.05; overshoot "
+          f"{fc['contact_force_overshoot']:.3f}, settling {fc['contact_force_settling_s']} s): "
+          f"{verdict(ok)}")
     speeds = []
     for _ in range(5):  # the best of five: the host is shared
         _, m = run("bilateral5b-self-correcting-sine")

@@ -28,7 +28,8 @@ HUB = ("configs/drives/virtual-servo-hub-master.yaml",
        "configs/drives/virtual-servo-hub-slave.yaml")
 REPEATS = 3
 TARGET_X = 5.0
-METRICS = ("position_error_rms_m", "force_error_rms_N", "transparency", "peak_contact_force_N")
+METRICS = ("position_error_rms_m", "force_error_rms_N", "force_tracking_rms_N",
+           "peak_contact_force_N")
 
 
 def timed(loaded) -> tuple[float, float, dict, str]:

@@ -36,6 +36,7 @@ from hil.config import (
     RecordingConfig,
     RunConfig,
     _apply_override,
+    _as_sourcemap,
     _deep_merge,
     _origin_for,
     _read_with_includes,
@@ -86,6 +87,16 @@ class OperatorPoint:
 
 
 @dataclass(frozen=True)
+class ProbeConfig:
+    """A probing motion added to the operator's intention during the hold (from ``push.t_s``
+    to ``hold.t_s``, whole periods only): ``x_h += A sin(2 pi f (t - t_push))``; the felt
+    contact stiffness is fitted on it (docs/bilateral.md "Metrics"). ``amplitude_m`` 0: off."""
+
+    amplitude_m: float = num(0.0, 0.0, 0.01, unit="m", doc="A, 0 = no probe")
+    frequency_hz: float = num(1.0, 0.0, 50.0, lo_open=True, unit="Hz", doc="f")
+
+
+@dataclass(frozen=True)
 class OperatorConfig:
     """Scripted intention behind a hand impedance, or ``none`` (a person on a real device)."""
 
@@ -97,6 +108,7 @@ class OperatorConfig:
     release: Optional[OperatorPoint] = None  # noqa: UP045 (the loader reads typing.Union)
     hand_stiffness_N_per_m: float = num(300.0, 0.0, unit="N/m", doc="Kh")
     hand_damping_Ns_per_m: float = num(10.0, 0.0, unit="N s/m", doc="Bh")
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
 
 
 @dataclass(frozen=True)
@@ -198,7 +210,40 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
                    ) -> LoadedBilateral:
     """Load a bilateral scenario and both drive files; :class:`ConfigError` names file, line, key."""
     path = Path(path)
+    return load_bilateral_data(_read_with_includes(path), path.parent, overrides, str(path))
+
+
+def bilateral_data(path: str | os.PathLike) -> dict:
+    """A bilateral scenario file (includes read, ``file:`` paths and the drive files made
+    absolute) as a plain mapping that :func:`load_bilateral_data` takes again (a sweep's
+    base: every point resolves from it without reading the scenario file)."""
+    path = Path(path)
     data = _read_with_includes(path)
+    drives = data.get("drives")
+    if isinstance(drives, dict):
+        for role in ("master", "slave"):
+            raw = drives.get(role)
+            if isinstance(raw, str) and raw and not os.path.isabs(raw):
+                drives[role] = str((path.parent / raw).resolve())
+    return _plain(data)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def load_bilateral_data(data: dict, folder: str | os.PathLike,
+                        overrides: list[str] | tuple[str, ...] = (), source: str = ""
+                        ) -> LoadedBilateral:
+    """:func:`load_bilateral` of a mapping (relative drive files relative to ``folder``)."""
+    path = Path(source or "<dict>")
+    base = Path(folder)
+    if not isinstance(data, SourceMap):
+        data = _as_sourcemap(data, Origin(source or "<dict>"))
     for text in overrides:
         parts, value = parse_override(text)
         _apply_override(data, parts, value)
@@ -220,9 +265,18 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
     if any(b < a for a, b in itertools.pairwise(times)):
         raise ConfigError("the phases' t_s must not decrease (approach, contact, push, hold, "
                           "release)", "operator", _origin_for(data, "operator"))
+    if cfg.operator.probe.amplitude_m > 0:
+        op = cfg.operator
+        if op.kind != "scripted" or op.push is None or op.hold is None:
+            raise ConfigError("a probe runs in the hold: it needs a scripted operator with "
+                              "push and hold", "operator.probe", _origin_for(data, "operator"))
+        if probe_periods(op) < 2:
+            raise ConfigError(f"the hold ({op.push.t_s:g} to {op.hold.t_s:g} s) holds fewer "
+                              f"than 2 periods at {op.probe.frequency_hz:g} Hz",
+                              "operator.probe.frequency_hz", _origin_for(data, "operator"))
     # the link and the estimator are checked as a single-axis run's (on the master's axis)
     shared = {k: data[k] for k in ("link", "estimator") if k in data}
-    axes = [_axis_config(cfg, role, path.parent, _origin_for(data, f"drives.{role}"),
+    axes = [_axis_config(cfg, role, base, _origin_for(data, f"drives.{role}"),
                          shared if role == "master" else {})
             for role in ("master", "slave")]
     _check_pair(axes[0], axes[1], _origin_for(data, "drives.slave"))
@@ -329,13 +383,42 @@ def _operator_points(op: OperatorConfig) -> list[tuple[float, float]]:
     return [(p.t_s, p.x_m) for p in pts if p is not None]
 
 
+def probe_periods(op: OperatorConfig) -> int:
+    """Whole periods of the probe between ``push.t_s`` and ``hold.t_s`` (0: no probe)."""
+    p = op.probe
+    if p.amplitude_m <= 0 or op.push is None or op.hold is None:
+        return 0
+    return int(math.floor((op.hold.t_s - op.push.t_s) * p.frequency_hz + 1e-9))
+
+
+def probe_window(op: OperatorConfig) -> tuple[float, float] | None:
+    """(start, end) [s] of the probe's whole periods, or None without a probe."""
+    n = probe_periods(op)
+    if n == 0 or op.push is None:
+        return None
+    return op.push.t_s, op.push.t_s + n / op.probe.frequency_hz
+
+
 class Operator:
     """Scripted intention x_h(t) (piecewise linear from (0, x0), held after the last point)
     behind a hand impedance f_h = Kh (x_h - x_m) + Bh (v_h - v_m) [N] on the master."""
 
-    def __init__(self, op: OperatorConfig, x0: float) -> None:
+    def __init__(self, op: OperatorConfig, x0: float, ts: float = 0.001) -> None:
         self.kind = op.kind
         pts = [(0.0, x0), *_operator_points(op)]
+        window = probe_window(op)
+        if window is not None:
+            # the probe as the intention sampled every period ts [s] (its points exact at the
+            # cycles; the loop interpolates linearly between points)
+            t0, t1 = window
+            x_hold = op.push.x_m if op.push is not None else x0
+            n = int(round((t1 - t0) / ts))
+            w = 2.0 * math.pi * op.probe.frequency_hz
+            i = max(j for j, p in enumerate(pts) if p[0] == t0 and p[1] == x_hold)
+            probe = [(t0 + j * ts, x_hold + op.probe.amplitude_m * math.sin(w * j * ts))
+                     for j in range(1, n + 1)]
+            probe[-1] = (t1, x_hold)
+            pts = pts[: i + 1] + probe + pts[i + 1:]
         self.t = [p[0] for p in pts]
         self.x = [p[1] for p in pts]
         self.kh = op.hand_stiffness_N_per_m
@@ -478,7 +561,7 @@ class BilateralLoop:
         self.mn = c.mass_kg
         self.x_m0 = loaded.master.plant.initial_position_m
         self.x_s0 = loaded.slave.plant.initial_position_m
-        self.op = Operator(cfg.operator, self.x_m0)
+        self.op = Operator(cfg.operator, self.x_m0, ts)
         cap = int(math.ceil((cfg.link.max_delay_s + 6.0 * cfg.link.jitter_s) / ts)) + 8
         self.fwd = DelayLine(cap, FWD_WIDTH, cfg.link.jitter_s, cfg.link.loss_probability,
                              cfg.seed * 2 + 1)
@@ -526,37 +609,91 @@ def _max_abs(a: np.ndarray) -> float | None:
     return float(np.max(np.abs(a))) if a.size else None
 
 
+def best_shift(a: np.ndarray, b: np.ndarray, max_shift: int) -> tuple[float | None, int | None]:
+    """(rms of ``a[k] - b[k - s]`` [unit of a], s) for the shift ``s`` in ``0..max_shift``
+    [samples] that minimises it, over the same samples ``max_shift <= k < n`` for every
+    shift (so the shifts compare); (None, None) when the run is shorter than the shift."""
+    n = len(a)
+    if n <= max_shift + 1:
+        return None, None
+    ref = a[max_shift:]
+    best, arg = math.inf, 0
+    for sh in range(max_shift + 1):
+        d = ref - b[max_shift - sh:n - sh]
+        e = float(np.nanmean(d * d))
+        if e < best:
+            best, arg = e, sh
+    return (math.sqrt(best), arg) if math.isfinite(best) else (None, None)
+
+
+def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """``mask`` widened by ``radius`` samples on both sides."""
+    n = len(mask)
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return mask.copy()
+    edge = np.zeros(n + 1, dtype=np.int64)
+    np.add.at(edge, np.clip(idx - radius, 0, n), 1)
+    np.add.at(edge, np.clip(idx + radius + 1, 0, n), -1)
+    return np.cumsum(edge[:n]) > 0
+
+
+#: the metrics of every bilateral run.json (None where a run has no value for one)
+METRIC_KEYS = (
+    "position_error_rms_m", "position_error_max_m", "force_error_rms_N", "force_error_max_N",
+    "peak_contact_force_N", "max_penetration_m",
+    "force_tracking_rms_N", "force_tracking_rel_rms", "force_tracking_shift_s",
+    "position_tracking_rms_m", "position_tracking_shift_s",
+    "free_motion_damping_Ns_per_m", "free_motion_mass_kg", "free_motion_force_rms_N",
+    "felt_stiffness_N_per_m", "felt_damping_Ns_per_m", "felt_stiffness_ratio",
+    "felt_stiffness_error",
+    "contact_force_error_rel", "contact_force_overshoot", "contact_force_settling_s",
+    "rtt_est_rmse_s", "delay_used_rmse_s")
+
+#: the tolerance band of the settling time, as a share of the set-point
+SETTLING_BAND = 0.02
+
+
 def metrics(loaded: LoadedBilateral, rec: np.ndarray, d1: np.ndarray, d2: np.ndarray,
             settle_s: float = 1.0) -> dict:
-    """run.json metrics of a bilateral recording (docs/bilateral.md)."""
+    """run.json metrics of a bilateral recording (definitions in docs/bilateral.md "Metrics").
+
+    On recorded truth: the operator's force ``f_h``, the wall's force ``f_env``, the positions,
+    the true round trip (for the alignment range). On estimates (the RFOB's ``f̂``):
+    ``force_error_rms_N``, ``force_error_max_N`` only."""
     cfg = loaded.cfg
     ts = cfg.sample_time_s
     n = len(rec)
     out: dict = {"cycles": n, "simulated_s": n * ts}
+    out.update(dict.fromkeys(METRIC_KEYS))
     if n == 0:
         return out
     col = {name: rec[:, i] for name, i in COL.items()}
     k = np.arange(n)
     skip = int(settle_s / ts)
     sel = k >= skip
-    # position error x_s(t) - x_m(t - T1(t))
+    arch = cfg.bilateral.architecture
+    force_control = arch == "force"  # the master holds: no tracking
+    # position error x_s(t) - x_m(t - T1(t)), with the true T1 (truth)
     lag1 = np.clip(np.round(d1[:n] / ts).astype(int), 0, None)
     src = k - lag1
     ok = sel & (src >= 0)
     e_pos = np.full(n, np.nan)
     e_pos[ok] = col["x_s"][ok] - col["x_m"][src[ok]]
-    force_control = cfg.bilateral.architecture == "force"  # the master holds: no tracking
-    out["position_error_rms_m"] = None if force_control else _rms(e_pos)
-    out["position_error_max_m"] = None if force_control else _max_abs(e_pos)
+    if not force_control:
+        out["position_error_rms_m"] = _rms(e_pos)
+        out["position_error_max_m"] = _max_abs(e_pos)
     f_env = col["f_env"]
-    peak = _max_abs(f_env) or 0.0
-    out["peak_contact_force_N"] = peak
-    if cfg.bilateral.architecture == "force":
-        fr = np.array([force_reference(cfg.bilateral.force_reference, t) for t in col["t"]])
-        fr_end = cfg.bilateral.force_reference.ramp_start_s + cfg.bilateral.force_reference.ramp_s
-        e_f = np.where(col["t"] >= fr_end + 1.0,
-                       fr - cfg.environment.side * col["f_hat_s"], np.nan)
-        peak = max(peak, abs(cfg.bilateral.force_reference.f_ref_N))
+    out["peak_contact_force_N"] = _max_abs(f_env) or 0.0
+    out["max_penetration_m"] = float(np.nanmax(col["penetration"]))
+    env = cfg.environment
+    fr_cfg = cfg.bilateral.force_reference
+    # the RFOB-based force error (an estimate; docs/bilateral.md)
+    fr = np.zeros(n)
+    if force_control:
+        fr = np.array([force_reference(fr_cfg, t) for t in col["t"]])
+        fr_end = fr_cfg.ramp_start_s + fr_cfg.ramp_s
+        e_f = np.where(col["t"] >= fr_end + 1.0, fr - env.side * col["f_hat_s"], np.nan)
     else:
         lag2 = np.clip(np.round(d2[:n] / ts).astype(int), 0, None)
         src2 = k - lag2
@@ -565,22 +702,109 @@ def metrics(loaded: LoadedBilateral, rec: np.ndarray, d1: np.ndarray, d2: np.nda
         e_f[ok2] = col["f_hat_m"][ok2] + col["f_hat_s"][src2[ok2]]
     out["force_error_rms_N"] = _rms(e_f)
     out["force_error_max_N"] = _max_abs(e_f)
-    rms_f = out["force_error_rms_N"]
-    out["force_error_rel_peak"] = (rms_f / peak) if (rms_f is not None and peak > 0) else None
-    out["max_penetration_m"] = float(np.nanmax(col["penetration"]))
-    out["transparency"] = None
-    env = cfg.environment
-    if env.enabled and env.stiffness_N_per_m > 0 and cfg.bilateral.architecture != "force":
-        contact = sel & (col["penetration"] > 0.0005)
-        if contact.sum() > 50:
-            xm, felt = col["x_m"][contact], -env.side * col["f_hat_m"][contact]
-            a = np.vstack([xm, np.ones_like(xm)]).T
-            slope = float(np.linalg.lstsq(a, felt, rcond=None)[0][0]) * env.side
-            out["transparency"] = slope / env.stiffness_N_per_m
+    if force_control:
+        out.update(_force_control_metrics(loaded, col, fr))
+    else:
+        out.update(_bilateral_metrics(loaded, col))
     est = col["rtt_est"]
     true = col["rtt_true"]
     both = np.isfinite(est) & np.isfinite(true)
     out["rtt_est_rmse_s"] = _rms(est[both] - true[both]) if both.any() else None
     both = np.isfinite(col["delay_used"]) & np.isfinite(true) & sel
     out["delay_used_rmse_s"] = _rms(col["delay_used"][both] - true[both]) if both.any() else None
+    return out
+
+
+def alignment_samples(loaded: LoadedBilateral, rtt_true: np.ndarray) -> int:
+    """The largest shift [samples] the tracking metrics try: the largest true round trip of
+    the run plus 0.1 s."""
+    fin = rtt_true[np.isfinite(rtt_true)]
+    top = float(fin.max()) if fin.size else 0.0
+    return int(round((top + 0.1) / loaded.cfg.sample_time_s))
+
+
+def _bilateral_metrics(loaded: LoadedBilateral, col: dict) -> dict:
+    """Four-channel and position-force: tracking, free-motion impedance, felt stiffness
+    (all on recorded truth)."""
+    cfg = loaded.cfg
+    ts = cfg.sample_time_s
+    out: dict = {}
+    f_env, f_h, t = col["f_env"], col["f_h"], col["t"]
+    n = len(t)
+    lmax = alignment_samples(loaded, col["rtt_true"])
+    # force tracking: f_h(t) against -f_env(t - tau), the best tau in [0, lmax]
+    err, sh = best_shift(f_h, -f_env, lmax)
+    ref = _rms(f_env[lmax:]) if n > lmax else None
+    if err is not None and sh is not None:
+        out["force_tracking_rms_N"] = err
+        out["force_tracking_shift_s"] = sh * ts
+        out["force_tracking_rel_rms"] = err / ref if ref else None
+    err, sh = best_shift(col["x_s"], col["x_m"], lmax)
+    if err is not None and sh is not None:
+        out["position_tracking_rms_m"] = err
+        out["position_tracking_shift_s"] = sh * ts
+    # free motion: no contact within the alignment range either side, the probe left out
+    free = ~_dilate(np.abs(f_env) > cfg.bilateral.contact_threshold_N, lmax)
+    window = probe_window(cfg.operator)
+    if window is not None:
+        free &= ~((t >= window[0]) & (t < window[1]))
+    free[0] = False
+    v_m = col["v_m"]
+    a_m = np.gradient(v_m, ts) if n > 2 else np.zeros(n)
+    free &= np.isfinite(f_h) & np.isfinite(v_m)
+    if free.sum() >= 200 and float(np.std(v_m[free])) > 1e-6:
+        a = np.vstack([v_m[free], a_m[free], np.ones(int(free.sum()))]).T
+        coef = np.linalg.lstsq(a, f_h[free], rcond=None)[0]
+        out["free_motion_damping_Ns_per_m"] = float(coef[0])
+        out["free_motion_mass_kg"] = float(coef[1])
+        out["free_motion_force_rms_N"] = _rms(f_h[free])
+    # felt stiffness: the probe's fundamental, Re(F_h / X_m), after its first period
+    env = cfg.environment
+    if window is not None and env.enabled and env.stiffness_N_per_m > 0:
+        f = cfg.operator.probe.frequency_hz
+        t0, t1 = window[0] + 1.0 / f, window[1]
+        i0, i1 = int(round(t0 / ts)), int(round(t1 / ts))
+        if i1 <= n and i1 - i0 > 10:
+            tt = t[i0:i1]
+            w = 2.0 * math.pi * f
+            # least squares on [1, t, cos wt, sin wt]: the probe's phasor, an offset and a
+            # drift apart (a linear detrend first would take part of the sine with it)
+            a = np.vstack([np.ones_like(tt), tt - tt.mean(), np.cos(w * tt), np.sin(w * tt)]).T
+            cx = np.linalg.lstsq(a, col["x_m"][i0:i1], rcond=None)[0]
+            cf = np.linalg.lstsq(a, f_h[i0:i1], rcond=None)[0]
+            x_w = complex(cx[2], -cx[3])
+            if abs(x_w) > 0:
+                z = complex(cf[2], -cf[3]) / x_w
+                out["felt_stiffness_N_per_m"] = z.real
+                out["felt_damping_Ns_per_m"] = z.imag / w
+                out["felt_stiffness_ratio"] = z.real / env.stiffness_N_per_m
+                out["felt_stiffness_error"] = abs(z.real / env.stiffness_N_per_m - 1.0)
+    return out
+
+
+def _force_control_metrics(loaded: LoadedBilateral, col: dict, fr: np.ndarray) -> dict:
+    """Remote force control, on the true contact force ``-side f_env`` from the ramp's end:
+    rms error and overshoot relative to the set-point, settling time into 2 %."""
+    cfg = loaded.cfg
+    frc = cfg.bilateral.force_reference
+    t = col["t"]
+    target = abs(frc.f_ref_N)
+    out: dict = {}
+    if target <= 0:
+        return out
+    f_true = -cfg.environment.side * col["f_env"]
+    after = t >= frc.ramp_start_s + frc.ramp_s
+    if not after.any():
+        return out
+    e = f_true[after] - fr[after]
+    out["contact_force_error_rel"] = (_rms(e) or 0.0) / target
+    sign = 1.0 if frc.f_ref_N > 0 else -1.0
+    pushed = sign * f_true[t >= frc.ramp_start_s]
+    out["contact_force_overshoot"] = max(0.0, float(np.max(pushed)) - target) / target
+    bad = np.flatnonzero(~(np.abs(e) <= SETTLING_BAND * target))
+    t_after = t[after]
+    if bad.size == 0:
+        out["contact_force_settling_s"] = 0.0
+    elif bad[-1] + 1 < len(t_after):
+        out["contact_force_settling_s"] = float(t_after[bad[-1] + 1] - t_after[0])
     return out

@@ -121,30 +121,37 @@ def test_history_reads_past_interpolated():
 # --------------------------------------------------------------------------------------------
 
 
+# force_rel: force tracking on the truth (f_h against -f_env, best shift, / rms f_env)
 @pytest.mark.parametrize("name, pos_rms, force_rel, peak, pen", [
-    ("bilateral1-no-delay", 0.0003, 0.03, 15.0, 0.003),
-    ("bilateral3-cdob-constant", 0.002, 0.25, 15.0, 0.003),
-    ("bilateral4-smith-right", 0.001, 0.25, 10.0, 0.003),
-    ("bilateral4b-smith-wrong", 0.001, 0.25, 10.0, 0.003),
-    ("bilateral5a-self-correcting-constant", 0.001, 0.25, 10.0, 0.003),
-    ("bilateral5b-self-correcting-sine", 0.001, 0.25, 10.0, 0.003),
-    ("bilateral5c-self-correcting-sine-known-environment", 0.0003, 0.2, 8.0, 0.003),
-    ("bilateral5d-self-correcting-trace", 0.001, 0.25, 10.0, 0.003),
-    ("bilateral6-position-force-smith", 0.0005, 0.25, 10.0, 0.003),
+    ("bilateral1-no-delay", 0.0003, 0.05, 15.0, 0.003),
+    ("bilateral3-cdob-constant", 0.002, 0.3, 15.0, 0.003),
+    ("bilateral4-smith-right", 0.001, 0.4, 10.0, 0.003),
+    ("bilateral4b-smith-wrong", 0.001, 0.5, 10.0, 0.003),
+    ("bilateral5a-self-correcting-constant", 0.001, 0.45, 10.0, 0.003),
+    ("bilateral5b-self-correcting-sine", 0.001, 0.45, 10.0, 0.003),
+    ("bilateral5c-self-correcting-sine-known-environment", 0.0003, 0.25, 8.0, 0.003),
+    ("bilateral5d-self-correcting-trace", 0.001, 0.45, 10.0, 0.003),
+    ("bilateral6-position-force-smith", 0.0005, 0.45, 10.0, 0.003),
     ("bilateral6b-position-force-none", 0.003, 0.3, 50.0, 0.01),  # the contact bounces
 ])
 def test_bilateral_scenarios_complete_within_bounds(name, pos_rms, force_rel, peak, pen):
     res, m = run(name)
     assert res.outcome == "completed", res.stop_reason
     assert m["position_error_rms_m"] < pos_rms
-    assert m["force_error_rel_peak"] < force_rel
+    assert m["force_tracking_rel_rms"] < force_rel
     assert 4.0 < m["peak_contact_force_N"] < peak  # the operator did push into the wall
     assert m["max_penetration_m"] < pen
 
 
+PROBE = "operator.probe={amplitude_m: 0.0005, frequency_hz: 1.0}"
+
+
 def test_no_delay_is_transparent():
-    _, m = run("bilateral1-no-delay")
-    assert 0.6 < m["transparency"] < 1.2
+    """Without delay the operator feels the wall's stiffness (the probe in the hold, fitted at
+    its frequency) and the wall's force (force tracking on the truth)."""
+    _, m = run("bilateral1-no-delay", PROBE)
+    assert 0.8 < m["felt_stiffness_ratio"] < 1.2
+    assert m["force_tracking_rel_rms"] < 0.05 and m["force_tracking_shift_s"] < 0.01
 
 
 def test_self_correcting_estimate_finds_round_trip():
@@ -162,7 +169,8 @@ def test_remote_force_control_uncompensated_fails_self_correcting_holds():
     assert res.outcome == "safety_stop" and "position limit" in res.stop_reason
     res, m = run("bilateral8-force-self-correcting")
     assert res.outcome == "completed", res.stop_reason
-    assert m["force_error_rel_peak"] < 0.05
+    assert m["contact_force_error_rel"] < 0.05  # the true force, from the ramp's end
+    assert m["contact_force_settling_s"] is not None and m["contact_force_settling_s"] < 1.0
     f = res.rec[2000:, COL["f_hat_s"]]
     assert np.all(np.abs(f - 5.0) < 0.25)
     assert abs(float(np.mean(res.rec[2000:, COL["f_env"]])) + 5.0) < 0.1  # the true force
@@ -177,12 +185,13 @@ def test_remote_force_control_uncompensated_fails_self_correcting_holds():
 def test_remote_force_control_holds_other_walls_and_delays(sets):
     res, m = run("bilateral8-force-self-correcting", *sets)
     assert res.outcome == "completed", res.stop_reason
-    assert m["force_error_rel_peak"] < 0.05
+    assert m["contact_force_error_rel"] < 0.07
 
 
 # every architecture with every compensation, on the scenario of its self-correcting Smith
 # (fixed Smith at the 0.2 s mean round trip): (outcome, position error rms bound [m] or None,
-# force error rms / peak bound or None)
+# force bound or None: force tracking relative rms, for force control the true contact force
+# error relative to the set-point)
 MATRIX_BASE = {"four_channel": "bilateral5a-self-correcting-constant",
                "position_force": "bilateral6-position-force-smith",
                "force": "bilateral8-force-self-correcting"}
@@ -190,13 +199,13 @@ MATRIX_BASE = {"four_channel": "bilateral5a-self-correcting-constant",
 
 @pytest.mark.parametrize("arch, comp, outcome, pos_rms, force_rel", [
     ("four_channel", "none", "completed", None, None),  # oscillates: see the test below
-    ("four_channel", "cdob", "completed", 0.001, 0.25),
-    ("four_channel", "smith", "completed", 0.001, 0.25),
-    ("four_channel", "smith_adaptive", "completed", 0.001, 0.25),
+    ("four_channel", "cdob", "completed", 0.001, 0.3),
+    ("four_channel", "smith", "completed", 0.001, 0.4),
+    ("four_channel", "smith_adaptive", "completed", 0.001, 0.45),
     ("position_force", "none", "completed", 0.003, 0.3),
-    ("position_force", "cdob", "completed", 0.002, 0.3),
-    ("position_force", "smith", "completed", 0.0005, 0.25),
-    ("position_force", "smith_adaptive", "completed", 0.0005, 0.25),
+    ("position_force", "cdob", "completed", 0.002, 0.6),
+    ("position_force", "smith", "completed", 0.0005, 0.45),
+    ("position_force", "smith_adaptive", "completed", 0.0005, 0.45),
     ("force", "none", "safety_stop", None, None),
     ("force", "cdob", "completed", None, None),
     # a fixed Smith at the mean of 0.2 + 0.05 sin t s runs away; the self-correcting one holds
@@ -214,7 +223,8 @@ def test_every_architecture_and_compensation(arch, comp, outcome, pos_rms, force
     if pos_rms is not None:
         assert m["position_error_rms_m"] < pos_rms
     if force_rel is not None:
-        assert m["force_error_rel_peak"] < force_rel
+        key = "contact_force_error_rel" if arch == "force" else "force_tracking_rel_rms"
+        assert m[key] < force_rel
 
 
 def test_remote_force_control_cdob_stable_but_does_not_hold_the_force():
@@ -223,7 +233,7 @@ def test_remote_force_control_cdob_stable_but_does_not_hold_the_force():
     the 5 N reference (docs/bilateral.md, bilateral 7b)."""
     res, m = run("bilateral7b-force-cdob")
     assert res.outcome == "completed", res.stop_reason
-    assert m["force_error_rel_peak"] > 0.2
+    assert m["contact_force_error_rel"] > 0.2
     _, smith = run("bilateral8-force-self-correcting")
     assert m["force_error_rms_N"] > 100 * smith["force_error_rms_N"]
 
@@ -234,7 +244,7 @@ def test_remote_force_control_needs_the_contact_model():
     _, contact = run("bilateral8-force-self-correcting")
     _, mass = run("bilateral8-force-self-correcting", "bilateral.slave_model=mass")
     assert mass["force_error_rms_N"] > 10 * contact["force_error_rms_N"]
-    assert mass["force_error_rel_peak"] > 0.05
+    assert mass["contact_force_error_rel"] > 0.1
 
 
 def test_remote_force_control_fixed_smith_wrong_delay_fails():
@@ -244,7 +254,7 @@ def test_remote_force_control_fixed_smith_wrong_delay_fails():
     assert res.outcome == "safety_stop"
     res, m = run("bilateral8b-force-smith-wrong", "bilateral.smith_delay_s=0.2")
     assert res.outcome == "completed", res.stop_reason
-    assert m["force_error_rel_peak"] < 0.05
+    assert m["contact_force_error_rel"] < 0.05
 
 
 def test_position_force_uncompensated_is_three_times_worse():
@@ -256,7 +266,7 @@ def test_position_force_uncompensated_is_three_times_worse():
     res_n, none = run("bilateral6b-position-force-none")
     res_c, comp = run("bilateral6-position-force-smith")
     assert res_c.outcome == "completed", res_c.stop_reason
-    assert nodelay["force_error_rel_peak"] < 0.05
+    assert nodelay["force_tracking_rel_rms"] < 0.1
     assert none["force_error_rms_N"] > 3 * comp["force_error_rms_N"]
     assert none["peak_contact_force_N"] > 3 * comp["peak_contact_force_N"]
 
@@ -275,7 +285,7 @@ def test_four_channel_uncompensated_oscillates_where_the_smith_holds():
     x_s = res_n.rec[6500:, COL["x_s"]]  # released, back to 0: free-space swing
     assert float(np.ptp(x_s)) > 0.01
     _, nodelay = run("bilateral1-no-delay")
-    assert nodelay["transparency"] > 0.95 and nodelay["force_error_rel_peak"] < 0.03
+    assert nodelay["force_tracking_rel_rms"] < 0.03
 
 
 def test_four_channel_force_error_floor_is_the_operators_force_change():
@@ -354,8 +364,9 @@ def test_hil_run_bilateral_writes_recording(capsys, tmp_path):
     meta = json.loads((out / "run.json").read_text())
     assert meta["kind"] == "bilateral" and meta["outcome"] == "completed"
     for key in ("position_error_rms_m", "position_error_max_m", "force_error_rms_N",
-                "force_error_max_N", "force_error_rel_peak", "max_penetration_m",
-                "transparency", "outcome"):
+                "force_error_max_N", "max_penetration_m", "force_tracking_rms_N",
+                "force_tracking_rel_rms", "position_tracking_rms_m", "felt_stiffness_N_per_m",
+                "free_motion_damping_Ns_per_m", "contact_force_error_rel", "outcome"):
         assert key in meta["metrics"]
 
 
@@ -422,10 +433,10 @@ def test_bad_drive_file_key_names_the_drive_file(capsys, tmp_path):
 def test_smith_with_known_environment_beats_uncompensated_on_position():
     """With the environment model right from the start the self-correcting Smith tracks the
     master almost as without delay; the uncompensated loop lags by far more."""
-    _, known = run("bilateral5c-self-correcting-sine-known-environment")
-    _, none = run("bilateral2-none-constant")
+    _, known = run("bilateral5c-self-correcting-sine-known-environment", PROBE)
+    _, none = run("bilateral2-none-constant", PROBE)
     assert known["position_error_rms_m"] * 3 < none["position_error_rms_m"]
-    assert known["transparency"] > 0.5 > none["transparency"]
+    assert known["felt_stiffness_error"] < 0.1 < none["felt_stiffness_error"]
 
 
 def test_link_checked_as_single_axis(capsys, tmp_path):

@@ -40,7 +40,7 @@ HUB = ("configs/drives/virtual-servo-hub-master.yaml", "configs/drives/virtual-s
 POSITION_M = 0.1e-3
 POS_RMS_M = 1e-6
 FORCE_RMS_N = 0.015
-TRANSPARENCY = 0.01
+FORCE_TRACKING_N = 0.015
 PEAK_N = 0.05
 FAULT_AT_CYCLE = 300
 DRIVES = scenario_dir().parent / "drives"
@@ -76,7 +76,8 @@ def assert_matches_direct(res, direct) -> None:
         assert np.max(np.abs(res.rec[:, COL[col]] - direct.rec[:, COL[col]])) < POSITION_M, col
     assert m["position_error_rms_m"] == pytest.approx(d["position_error_rms_m"], abs=POS_RMS_M)
     assert m["force_error_rms_N"] == pytest.approx(d["force_error_rms_N"], abs=FORCE_RMS_N)
-    assert m["transparency"] == pytest.approx(d["transparency"], abs=TRANSPARENCY)
+    assert m["force_tracking_rms_N"] == pytest.approx(d["force_tracking_rms_N"],
+                                                      abs=FORCE_TRACKING_N)
     assert m["peak_contact_force_N"] == pytest.approx(d["peak_contact_force_N"], abs=PEAK_N)
     # the run did touch the wall: the comparison covers the contact
     assert d["peak_contact_force_N"] > 2.0

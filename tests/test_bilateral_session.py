@@ -512,7 +512,7 @@ def test_bilateral_over_two_serial_servos_matches_direct(tmp_path, serial_pair):
     assert abs(m["position_error_rms_m"] - d["position_error_rms_m"]) < 0.02e-3
     assert abs(m["max_penetration_m"] - d["max_penetration_m"]) < 0.05e-3
     assert m["force_error_rms_N"] < d["force_error_rms_N"] + 0.05
-    assert abs(m["transparency"] - d["transparency"]) < 0.1
+    assert abs(m["force_tracking_rms_N"] - d["force_tracking_rms_N"]) < 0.1
     for s in servos:
         assert s.state is State.SWITCH_ON_DISABLED  # both disabled at the end
 

@@ -70,8 +70,16 @@ def maybe_run(args) -> int | None:
 
     print(f"  cycles {m['cycles']}  simulated {m['simulated_s']:.3f} s  wall {m['wall_s']:.3f} s")
     print(f"  position error rms {mm('position_error_rms_m')} max {mm('position_error_max_m')}; "
-          f"force error rms {fmt('force_error_rms_N', ' N')} ({fmt('force_error_rel_peak')} of "
-          f"peak); penetration {mm('max_penetration_m')}; transparency {fmt('transparency')}")
+          f"penetration {mm('max_penetration_m')}; peak contact {fmt('peak_contact_force_N', ' N')}")
+    if loaded.cfg.bilateral.architecture == "force":
+        print(f"  true contact force from the ramp's end: rms error "
+              f"{fmt('contact_force_error_rel')} of the set-point, overshoot "
+              f"{fmt('contact_force_overshoot')}, settling {fmt('contact_force_settling_s', ' s')}")
+    else:
+        print(f"  force tracking (felt vs true wall force, best shift) rms "
+              f"{fmt('force_tracking_rms_N', ' N')} ({fmt('force_tracking_rel_rms')} of the "
+              f"wall force's rms); felt stiffness {fmt('felt_stiffness_N_per_m', ' N/m')} "
+              f"({fmt('felt_stiffness_ratio')} of the wall's)")
     arming = res.summary["arming"]
     if arming.get("exchange_median_s") is not None:
         print(f"  arming: {arming['cycles']} cycles, both exchanges median "

@@ -89,7 +89,8 @@ class ProcessPool:
     kind = "process_pool"
 
     def __init__(self, workers: int | None = None,
-                 preload: tuple[str, ...] = ("hil.sweep.runner", "hil.session")) -> None:
+                 preload: tuple[str, ...] = ("hil.sweep.runner", "hil.session",
+                                              "hil.bilateral_session")) -> None:
         self.workers = int(workers or default_workers())
         if self.workers < 1:
             raise ValueError("workers must be >= 1")

@@ -19,15 +19,21 @@ from hil.sweep.spec import PlotSpec, SweepSpec
 from hil.sweep.table import PARQUET_NAME, read_columns
 
 DEFAULT_METRIC = "metrics.tracking_rms_shifted_m"
+#: the default of a bilateral sweep (force felt against the wall's true force, best shift)
+BILATERAL_DEFAULT_METRIC = "metrics.force_tracking_rms_N"
 SUMMARY_NAME = "summary.md"
 
 
-def default_plots(spec: SweepSpec) -> list[PlotSpec]:
-    """A heatmap of the shifted tracking RMS over the first two axes (a line plot for one)."""
+def default_plots(spec: SweepSpec, names: list[str] | None = None) -> list[PlotSpec]:
+    """A heatmap of the shifted tracking RMS (a bilateral table: the force tracking RMS) over
+    the first two axes (a line plot for one)."""
     cols = list(spec.columns)
+    metric = DEFAULT_METRIC
+    if names is not None and metric not in names and BILATERAL_DEFAULT_METRIC in names:
+        metric = BILATERAL_DEFAULT_METRIC
     if len(cols) >= 2:
-        return [PlotSpec(DEFAULT_METRIC, cols[1], cols[0], "heatmap")]
-    return [PlotSpec(DEFAULT_METRIC, cols[0], "", "line")]
+        return [PlotSpec(metric, cols[1], cols[0], "heatmap")]
+    return [PlotSpec(metric, cols[0], "", "line")]
 
 
 def metric_column(names: list[str], metric: str) -> str:
@@ -96,7 +102,7 @@ def plot_sweep(out_dir: str | os.PathLike, spec: SweepSpec) -> list[Path]:
     out = Path(out_dir)
     path = out / PARQUET_NAME
     names = pq.read_schema(path).names
-    plots = list(spec.plots) or default_plots(spec)
+    plots = list(spec.plots) or default_plots(spec, names)
     files: list[Path] = []
     md = [f"# {spec.name}", ""]
     for p in plots:

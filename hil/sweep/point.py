@@ -5,6 +5,7 @@ faster way to run one (a compiled lockstep path) changes this function and nothi
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -24,15 +25,29 @@ SCALARS = ("fallback_to_cdob",)
 #: config sections that do not change what a lockstep session computes (left out of the key)
 UNHASHED = ("name", "description", "recording", "realtime")
 #: columns that differ between two runs of the same point (wall-clock figures, where it ran)
-NONDETERMINISTIC = ("point_wall_s", "worker", "metrics.wall_s", "metrics.realtime_factor")
+NONDETERMINISTIC = ("point_wall_s", "worker", "metrics.wall_s", "metrics.realtime_factor",
+                    "metrics.speed_x_realtime")
 #: the row columns run_point always fills, before the flattened metrics
 ROW_BASE = ("outcome", "stop_reason", "error", "point_wall_s", "worker")
 
 
-def config_key(cfg: RunConfig) -> str:
+def config_dict(cfg: Any) -> dict:
+    """The resolved config as a mapping: a RunConfig's own; a bilateral scenario's with the
+    run configurations of its two axes under ``master`` and ``slave``."""
+    from hil.bilateral import LoadedBilateral
+
+    if isinstance(cfg, LoadedBilateral):
+        d = dataclasses.asdict(cfg.cfg)
+        d["master"] = {k: v for k, v in cfg.master.to_dict().items() if k not in UNHASHED}
+        d["slave"] = {k: v for k, v in cfg.slave.to_dict().items() if k not in UNHASHED}
+        return d
+    return cfg.to_dict()
+
+
+def config_key(cfg: Any) -> str:
     """16 hex digits of SHA-256 over the resolved config (canonical JSON, sorted keys),
     without the sections in :data:`UNHASHED`: equal keys, equal sessions."""
-    d = {k: v for k, v in cfg.to_dict().items() if k not in UNHASHED}
+    d = {k: v for k, v in config_dict(cfg).items() if k not in UNHASHED}
     text = json.dumps(d, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -58,25 +73,41 @@ def flatten(summary: dict) -> dict:
     return out
 
 
+def _session(cfg: Any, out_dir: str | Path | None) -> Any:
+    """Run the session of a RunConfig or of a bilateral scenario (both direct, lockstep)."""
+    from hil.bilateral import LoadedBilateral
+
+    if isinstance(cfg, LoadedBilateral):
+        from hil.bilateral_session import run_bilateral
+
+        kinds = (cfg.master.drive.kind, cfg.slave.drive.kind)
+        if kinds != ("direct", "direct") or cfg.cfg.clock != "lockstep":
+            raise ValueError("a sweep point runs on the direct backend in lockstep, got "
+                             f"drives {kinds[0]}/{kinds[1]}, clock={cfg.cfg.clock}")
+        return run_bilateral(cfg, out_dir)
+    from hil.session import Session
+
+    if cfg.drive.kind != "direct" or cfg.clock != "lockstep":
+        raise ValueError("a sweep point runs on the direct backend in lockstep, got "
+                         f"drive.kind={cfg.drive.kind}, clock={cfg.clock}")
+    return Session(cfg, out_dir=out_dir).run()
+
+
 def run_point(cfg: RunConfig, out_dir: str | Path | None = None) -> dict:
-    """Run one lockstep session of ``cfg`` on the direct backend; the table row (outcome,
+    """Run one lockstep session of ``cfg`` (a RunConfig, or a bilateral scenario's
+    :class:`hil.bilateral.LoadedBilateral`) on the direct backend; the table row (outcome,
     stop_reason, error, point_wall_s [s], worker, and the flattened run.json metrics).
 
     Never raises for a failing session: an exception is the row's ``error`` (outcome
     ``error``). ``out_dir`` keeps the session's recording there.
     """
-    from hil.session import Session
-
     t0 = time.perf_counter()
     row: dict[str, Any] = {"outcome": "error", "stop_reason": None, "error": None, "point_wall_s": None,
            "worker": f"{socket.gethostname()}:{os.getpid()}"}
     try:
-        if cfg.drive.kind != "direct" or cfg.clock != "lockstep":
-            raise ValueError("a sweep point runs on the direct backend in lockstep, got "
-                             f"drive.kind={cfg.drive.kind}, clock={cfg.clock}")
         if out_dir is not None:
             Path(out_dir).mkdir(parents=True, exist_ok=True)
-        result = Session(cfg, out_dir=out_dir).run()
+        result = _session(cfg, out_dir)
         row["outcome"] = result.outcome
         row["stop_reason"] = result.stop_reason or None
         if result.outcome == "error":

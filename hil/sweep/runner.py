@@ -103,7 +103,17 @@ def package_versions() -> dict:
 def probe_config(base: dict):
     """The base config cut to PROBE_CYCLES cycles: its row names and types the metric columns."""
     from hil.config import load_config
+    from hil.sweep.spec import is_bilateral_base
 
+    if is_bilateral_base(base):
+        from hil.bilateral import load_bilateral_data
+
+        loaded = load_bilateral_data(copy.deepcopy(base), ".")
+        d = PROBE_CYCLES * loaded.cfg.sample_time_s
+        return dataclasses.replace(
+            loaded, cfg=dataclasses.replace(loaded.cfg, duration_s=d),
+            master=dataclasses.replace(loaded.master, duration_s=d),
+            slave=dataclasses.replace(loaded.slave, duration_s=d))
     cfg = load_config(copy.deepcopy(base))
     return dataclasses.replace(cfg, duration_s=PROBE_CYCLES * cfg.sample_time_s)
 
@@ -257,15 +267,28 @@ def plan_task(task: tuple) -> tuple:
         except ConfigError as exc:
             errors.append((pt.index, exc.message, exc.key, exc.origin, pt.labels))
             continue
-        if cfg.drive.kind != "direct":
+        bad = _not_direct(cfg)
+        if bad:
             errors.append((pt.index, f"a sweep runs on the direct backend, got "
-                           f"{cfg.drive.kind!r}", "drive.kind", blame(pt, "drive.kind"),
-                           pt.labels))
+                           f"{bad[1]!r}", bad[0], blame(pt, bad[0]), pt.labels))
             continue
         key = pointmod.config_key(cfg)
         entries.append((pt.index, point_id(key, pt.labels), key, pt.labels,
                         pickle.dumps(cfg, protocol=pickle.HIGHEST_PROTOCOL)))
     return "range", entries, errors, time.perf_counter() - t0
+
+
+def _not_direct(cfg) -> tuple[str, str] | None:
+    """(key, kind) of a drive that is not on the direct backend, None when all are."""
+    from hil.bilateral import LoadedBilateral
+
+    if isinstance(cfg, LoadedBilateral):
+        for role in ("master", "slave"):
+            kind = getattr(cfg, role).drive.kind
+            if kind != "direct":
+                return f"drives.{role}", kind
+        return None
+    return None if cfg.drive.kind == "direct" else ("drive.kind", cfg.drive.kind)
 
 
 def _plan_lost(task: tuple, reason: str) -> tuple:
@@ -357,7 +380,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
     extra = tuple(extra) + ('clock="lockstep"',)
     res = SweepResult(out, total=spec.n_points)
     base = check_axes(spec, extra)
-    if base["drive"]["kind"] != "direct":
+    if "drive" in base and base["drive"]["kind"] != "direct":
         raise ConfigError(f"a sweep runs on the direct backend; the base uses "
                           f"{base['drive']['kind']!r}", "drive.kind", Origin(spec.base))
     out.mkdir(parents=True, exist_ok=True)

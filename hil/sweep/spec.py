@@ -231,6 +231,20 @@ def _resolve_files(value: Any, base: Path) -> Any:
     return value
 
 
+def _resolve_drives(key: str, value: Any, base: Path) -> Any:
+    """A bilateral point's drive files (``drives.master``, ``drives.slave``, ``drives:
+    {master, slave}``) made absolute relative to the spec's folder."""
+    def one(v: Any) -> Any:
+        return str((base / v).resolve()) if isinstance(v, str) and v and \
+            not os.path.isabs(v) else v
+
+    if key in ("drives.master", "drives.slave"):
+        return one(value)
+    if key == "drives" and isinstance(value, dict):
+        return {k: (one(v) if k in ("master", "slave") else v) for k, v in value.items()}
+    return value
+
+
 def _fail(msg: str, key: str, origin: Origin | None) -> None:
     raise ConfigError(msg, key, origin)
 
@@ -254,7 +268,8 @@ def _overrides_of(mapping: SourceMap, key: str, folder: Path) -> tuple[tuple[str
     for k, v in mapping.items():
         if not isinstance(k, str) or not k.strip(".") or " " in k:
             _fail(f"{k!r} is not a config key (key.path)", key, _origin(mapping, k))
-        out.append((k, _checked(v, f"{key}.{k}", _origin(mapping, k), folder)))
+        value = _checked(v, f"{key}.{k}", _origin(mapping, k), folder)
+        out.append((k, _resolve_drives(k, value, folder)))
     return tuple(out)
 
 
@@ -300,7 +315,8 @@ def _parse_axis(name: str, value: Any, origin: Origin, folder: Path) -> Axis:
     if isinstance(value, list):
         if not value:
             _fail("an axis needs at least one value", f"grid.{name}", origin)
-        value = [_checked(v, f"grid.{name}", origin, folder) for v in value]
+        value = [_resolve_drives(name, _checked(v, f"grid.{name}", origin, folder), folder)
+                 for v in value]
         vals: Any = tuple(AxisValue(_label(v), ((name, v),), origin) for v in value)
         return Axis(name, vals, origin)
     if _is_range(value):
@@ -492,18 +508,55 @@ def _resolve_base(base: str, folder: Path, origin: Origin | None) -> Path:
     raise AssertionError
 
 
+def is_bilateral_base(base: dict) -> bool:
+    """Whether a base mapping (:func:`base_dict`) is a bilateral scenario's."""
+    from hil.bilateral import is_bilateral
+
+    return is_bilateral(base)
+
+
 def base_dict(spec: SweepSpec, extra: tuple[str, ...] = ()) -> dict:
     """The base scenario resolved once (includes, defaults) with ``extra`` overrides, as a
-    plain mapping that :func:`hil.config.load_config` takes again: each point resolves from
-    it without reading YAML files."""
+    plain mapping that :func:`hil.config.load_config` (a bilateral base:
+    :func:`hil.bilateral.load_bilateral_data`) takes again: each point resolves from it
+    without reading YAML files."""
+    from hil.bilateral import bilateral_data, load_bilateral_data, scenario_is_bilateral
+
+    if scenario_is_bilateral(spec.base):
+        data = bilateral_data(spec.base)
+        for text in extra:
+            parts, value = parse_override(text)
+            _set(data, parts, value)
+        load_bilateral_data(copy.deepcopy(data), Path(spec.base).parent, (), spec.base)
+        return data
     cfg = load_config(spec.base, list(extra))
     return _plain(cfg.to_dict())
 
 
-def resolve(base: dict, point: Point) -> RunConfig:
-    """The point's resolved config; :class:`ConfigError` carries the spec line of the axis
-    value that set the failing key (else of the point's first axis value)."""
+def _set(data: dict, parts: list[str], value: Any) -> None:
+    """``data[parts[0]]...[parts[-1]] = value`` on plain mappings (mappings made as needed)."""
+    node = data
+    for i, part in enumerate(parts[:-1]):
+        child = node.get(part)
+        if child is None:
+            child = node[part] = {}
+        elif not isinstance(child, dict):
+            raise ConfigError("is not a mapping, cannot set a key below it",
+                              ".".join(parts[: i + 1]))
+        node = child
+    node[parts[-1]] = value
+
+
+def resolve(base: dict, point: Point) -> Any:
+    """The point's resolved config (a :class:`RunConfig`, or a
+    :class:`hil.bilateral.LoadedBilateral` for a bilateral base); :class:`ConfigError`
+    carries the spec line of the axis value that set the failing key (else of the point's
+    first axis value)."""
     try:
+        if is_bilateral_base(base):
+            from hil.bilateral import load_bilateral_data
+
+            return load_bilateral_data(copy.deepcopy(base), ".", list(point.overrides))
         return load_config(copy.deepcopy(base), list(point.overrides))
     except ConfigError as exc:
         raise ConfigError(exc.message, exc.key, blame(point, exc.key)) from None
@@ -551,16 +604,12 @@ def _check(base: dict, texts: list[str], origin: Origin) -> None:
     try:
         for text in texts:
             parts, value = parse_override(text)
-            node = data
-            for i, part in enumerate(parts[:-1]):
-                child = node.get(part)
-                if child is None:
-                    child = node[part] = {}
-                elif not isinstance(child, dict):
-                    raise ConfigError("is not a mapping, cannot set a key below it",
-                                      ".".join(parts[: i + 1]))
-                node = child
-            node[parts[-1]] = value
-        build(RunConfig, data)
+            _set(data, parts, value)
+        if is_bilateral_base(base):
+            from hil.bilateral import BilateralConfig
+
+            build(BilateralConfig, data)
+        else:
+            build(RunConfig, data)
     except ConfigError as exc:
         raise ConfigError(exc.message, exc.key, origin) from None

@@ -9,7 +9,7 @@ DEMO_OUT ?= runs/demo
 DEMO_SCENARIO ?= thesis7-self-correcting-sine
 DEMO_DRIVE ?= configs/drives/virtual-servo-inprocess.yaml
 
-.PHONY: install build demo test test-fast lint typecheck bench clean matrix
+.PHONY: install build demo test test-fast lint typecheck bench clean matrix bilateral-fair
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -72,6 +72,12 @@ matrix: build
 	cp $(MATRIX_OUT)/summary.md docs/results/compensation-vs-delay.md
 	cp $(MATRIX_OUT)/plots/tracking_rms_shifted_m-delay-compensation-link_jitter_s-0_0.png \
 	   docs/results/compensation-vs-delay.png
+
+# Bilateral and remote force control, every method tuned alike (README "Bilateral: each method
+# tuned alike", docs/bilateral.md): the maps and heatmaps into docs/results/bilateral-fair/,
+# the sweeps' tables into runs/bilateral-fair.
+bilateral-fair: build
+	$(BIN)/python bench/bilateral_fair.py --out docs/results/bilateral-fair --tables runs/bilateral-fair
 
 clean:
 	rm -rf build runs $(VENV) *.egg-info

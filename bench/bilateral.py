@@ -4,11 +4,13 @@ measured in this run (direct backend, lockstep, 1 kHz).
 - self-correcting Smith (correlation estimate) within 1.3x of the oracle (the same compensation
   fed the true effective round trip, ``delay_source: echo``) on position and force error, under
   a constant, a sinusoidal and a trace delay; first valid estimate within 1 s;
-- at the same gains, no compensation unstable or >= 3x worse on force error in stiff contact
-  (four-channel, position-force and remote force control; the four-channel row is not met, see
-  docs/bilateral.md "What this says, honestly");
-- remote force control: the self-correcting Smith within 5 % of the reference after settling
-  under 0.2 + 0.05 sin t s, where the uncompensated loop oscillates or stops;
+- at the scenarios' own gains (one hand-picked pair per architecture: information, not a
+  comparison; docs/bilateral.md "Each method tuned alike" and bench/bilateral_fair.py compare
+  methods tuned alike), no compensation unstable or >= 3x worse on the RFOB force error (an
+  estimate);
+- remote force control: the self-correcting Smith's true contact force within 5 % rms of the
+  set-point from the ramp's end under 0.2 + 0.05 sin t s (the overshoot and the 2 % settling
+  time printed beside it);
 - speed: a bilateral lockstep run at least 100x real time.
 
     python bench/bilateral.py
@@ -79,7 +81,8 @@ def main() -> int:
         rows.append([label, o_none, "unstable" if o_none != "completed" else f"{r:.2f}",
                      verdict(ok)])
     o_fc, fc = metrics["bilateral8-force-self-correcting"]
-    print("no compensation vs self-correcting Smith at the same gains (stiff contact)")
+    print("no compensation vs self-correcting Smith at the scenarios' gains (one pair each: "
+          "information, not a comparison; see bench/bilateral_fair.py)")
     print(table(rows, ["case", "uncompensated outcome", "force err ratio", "target >= 3 or unstable"]))
     print()
     rel = fc["contact_force_error_rel"]

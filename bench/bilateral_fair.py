@@ -387,7 +387,7 @@ def heatmaps(arch: str, cells: dict, names: list[str], out: Path) -> Path:
                                fontsize=7)
             ax.set_title(f"{name}: {'force' if key == 'force_ratio' else 'felt stiffness'}"
                          " / best", fontsize=8)
-    fig.subplots_adjust(left=0.2, right=0.84, top=0.95, bottom=0.04, hspace=0.35, wspace=0.1)
+    fig.subplots_adjust(left=0.2, right=0.84, top=0.92, bottom=0.04, hspace=0.35, wspace=0.1)
     if im is not None:
         fig.colorbar(im, ax=axes, shrink=0.5, label="ratio to the cell's best (capped at 10)")
     fig.suptitle(f"{arch}: each method against the best of the cell (1 = best; ✕ = safety stop)",

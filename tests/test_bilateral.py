@@ -272,7 +272,7 @@ def test_position_force_uncompensated_is_three_times_worse():
 
 
 def test_four_channel_uncompensated_oscillates_where_the_smith_holds():
-    """At the four-channel gains (Kp 8100, Kv 40, Kf 1: transparency 0.99 without delay) the
+    """At the four-channel gains (Kp 8100, Kv 40, Kf 1: force tracking within 2 % without delay) the
     uncompensated loop under 0.2 s oscillates in contact and after the release (the slave hits
     the wall at many times the hand's force and swings tens of mm); the self-correcting Smith
     at the same gains holds the contact: force error at least 3x lower (the bench's T2)."""

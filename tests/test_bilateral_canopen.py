@@ -9,7 +9,7 @@ the direct backend quantises the same way. Under the four-channel loop each axis
 Mn Kp / 2 = 2025 N/m, so the rounding acts as a dead band of 0.025 N / 2025 N/m = 12 um at
 worst; it is a zero-mean dither, not a bias, so the metrics move little: measured on
 bilateral1-no-delay, positions within 24 um, position error rms 0.07 um apart (of 8.8 um),
-force error rms 0.6 mN apart (of 45 mN), transparency 0.001 apart, peak contact force 3 mN.
+force error rms 0.6 mN apart (of 45 mN), transparency (a metric since removed) 0.001 apart, peak contact force 3 mN.
 The bounds below are four to twenty times those, and hold whatever the
 host's speed (lockstep: time passes only with SYNC).
 """

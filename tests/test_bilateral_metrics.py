@@ -153,7 +153,7 @@ def test_the_probe_runs_in_the_hold_only():
 def test_probe_needs_a_hold():
     from hil.config import ConfigError
 
-    with pytest.raises(ConfigError, match="operator.probe"):
+    with pytest.raises(ConfigError, match=r"operator\.probe"):
         loaded("bilateral1-no-delay", PROBE, "operator.hold=null")
     with pytest.raises(ConfigError, match="fewer than 2 periods"):
         loaded("bilateral1-no-delay", "operator.probe={amplitude_m: 0.0005, frequency_hz: 0.4}")

@@ -617,13 +617,26 @@ def best_shift(a: np.ndarray, b: np.ndarray, max_shift: int) -> tuple[float | No
     if n <= max_shift + 1:
         return None, None
     ref = a[max_shift:]
-    best, arg = math.inf, 0
-    for sh in range(max_shift + 1):
-        d = ref - b[max_shift - sh:n - sh]
-        e = float(np.nanmean(d * d))
-        if e < best:
-            best, arg = e, sh
-    return (math.sqrt(best), arg) if math.isfinite(best) else (None, None)
+    if not (np.all(np.isfinite(ref)) and np.all(np.isfinite(b))):
+        best, arg = math.inf, 0
+        for sh in range(max_shift + 1):
+            d = ref - b[max_shift - sh:n - sh]
+            with np.errstate(all="ignore"):
+                e = float(np.nanmean(d * d)) if np.isfinite(d).any() else math.nan
+            if e < best:
+                best, arg = e, sh
+        return (math.sqrt(best), arg) if math.isfinite(best) else (None, None)
+    # sum (a - b_s)^2 = sum a^2 - 2 sum a b_s + sum b_s^2 for every shift at once (the cross
+    # sums as one correlation), then the chosen shift's rms computed directly
+    m = len(ref)
+    cross = np.correlate(b, ref, mode="valid")[::-1]  # cross[s] = sum ref[i] b[L - s + i]
+    b2 = np.concatenate(([0.0], np.cumsum(b * b)))
+    starts = max_shift - np.arange(max_shift + 1)
+    sq_b = b2[starts + m] - b2[starts]
+    cost = float(np.dot(ref, ref)) - 2.0 * cross + sq_b
+    arg = int(np.argmin(cost))
+    d = ref - b[max_shift - arg:n - arg]
+    return math.sqrt(float(np.mean(d * d))), arg
 
 
 def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:

@@ -158,3 +158,18 @@ def test_probe_needs_a_hold():
     with pytest.raises(ConfigError, match="fewer than 2 periods"):
         loaded("bilateral1-no-delay", "operator.probe={amplitude_m: 0.0005, frequency_hz: 0.4}")
     assert dataclasses.asdict(loaded().cfg.operator)["probe"]["amplitude_m"] == 0.0
+
+
+def test_best_shift_equals_the_direct_search():
+    """The shift search done as one correlation gives the shift and rms of trying each shift
+    in turn (and a recording with missing values takes the direct search)."""
+    rng = np.random.default_rng(4)
+    a = np.cumsum(rng.normal(size=4000)) * 1e-4 + 0.01
+    b = np.roll(a, -57) + rng.normal(size=4000) * 1e-6  # a[k] = b[k - 57]
+    ref = a[200:]
+    direct = [float(np.sqrt(np.mean((ref - b[200 - s:4000 - s]) ** 2))) for s in range(201)]
+    err, sh = best_shift(a, b, 200)
+    assert sh == int(np.argmin(direct)) == 57 and err == pytest.approx(min(direct), rel=1e-12)
+    b[10] = np.nan
+    err2, sh2 = best_shift(a, b, 200)
+    assert sh2 == sh and err2 == pytest.approx(err, rel=1e-3)

@@ -151,3 +151,36 @@ def test_drive_files_of_a_sweep_axis_are_relative_to_the_spec(tmp_path):
     out = tmp_path / "out"
     res = run_sweep(load_spec(p), out, Inline(), progress=False, plots=False)
     assert res.ran == 1 and res.errors == 0, rows(out)[0]["error"]
+
+
+def test_bilateral_sweep_on_dask_gives_the_pool_table(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    import pyarrow.parquet as pq
+
+    from hil.sweep import point as pointmod
+    from hil.sweep.engines import DaskCluster
+    from hil.sweep.table import read_columns
+
+    def comparable(out):
+        names = [n for n in pq.read_schema(out / "results.parquet").names
+                 if n not in pointmod.NONDETERMINISTIC]
+        data = read_columns(out / "results.parquet", names)
+        order = sorted(range(len(data["point"])), key=lambda i: data["point"][i])
+        return {n: [data[n][i] for i in order] for n in names}
+
+    spec = load_spec(write(tmp_path, SPEC.replace("duration_s: 5.2", "duration_s: 2.0")))
+    pool = ProcessPool(2)
+    try:
+        run_sweep(spec, tmp_path / "pool", pool, progress=False, plots=False)
+    finally:
+        pool.close()
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  protocol="tcp://", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        engine = DaskCluster(cluster.scheduler_address, inflight=3)
+        try:
+            res = run_sweep(spec, tmp_path / "dask", engine, progress=False, plots=False)
+        finally:
+            engine.close()
+    assert res.ran == 4 and res.errors == 0
+    assert comparable(tmp_path / "dask") == comparable(tmp_path / "pool")

@@ -656,8 +656,8 @@ METRIC_KEYS = (
     "position_error_rms_m", "position_error_max_m", "force_error_rms_N", "force_error_max_N",
     "peak_contact_force_N", "max_penetration_m",
     "force_tracking_rms_N", "force_tracking_rel_rms", "force_tracking_shift_s",
-    "position_tracking_rms_m", "position_tracking_shift_s",
-    "free_motion_damping_Ns_per_m", "free_motion_mass_kg", "free_motion_force_rms_N",
+    "position_tracking_rms_m", "position_tracking_shift_s", "free_motion_tracking_rms_m",
+    "contact_force_tracking_rms_N", "free_motion_damping_Ns_per_m", "free_motion_mass_kg", "free_motion_force_rms_N",
     "felt_stiffness_N_per_m", "felt_damping_Ns_per_m", "felt_stiffness_ratio",
     "felt_stiffness_error",
     "contact_force_error_rel", "contact_force_overshoot", "contact_force_settling_s",
@@ -752,16 +752,29 @@ def _bilateral_metrics(loaded: LoadedBilateral, col: dict) -> dict:
         out["force_tracking_rms_N"] = err
         out["force_tracking_shift_s"] = sh * ts
         out["force_tracking_rel_rms"] = err / ref if ref else None
-    err, sh = best_shift(col["x_s"], col["x_m"], lmax)
-    if err is not None and sh is not None:
-        out["position_tracking_rms_m"] = err
-        out["position_tracking_shift_s"] = sh * ts
+    contact = np.abs(f_env) > cfg.bilateral.contact_threshold_N
+    if err is not None and sh is not None and n > lmax:
+        # hard-contact force tracking: the same shift, over the cycles in contact
+        k = np.arange(lmax, n)
+        sel = contact[lmax:]
+        if sel.any():
+            d = f_h[k[sel]] + f_env[k[sel] - sh]
+            out["contact_force_tracking_rms_N"] = _rms(d)
+    p_err, p_sh = best_shift(col["x_s"], col["x_m"], lmax)
+    if p_err is not None and p_sh is not None:
+        out["position_tracking_rms_m"] = p_err
+        out["position_tracking_shift_s"] = p_sh * ts
     # free motion: no contact within the alignment range either side, the probe left out
-    free = ~_dilate(np.abs(f_env) > cfg.bilateral.contact_threshold_N, lmax)
+    free = ~_dilate(contact, lmax)
     window = probe_window(cfg.operator)
     if window is not None:
         free &= ~((t >= window[0]) & (t < window[1]))
     free[0] = False
+    if p_sh is not None and n > lmax:
+        # free-motion tracking: the position error at that shift, over the free cycles
+        k = np.flatnonzero(free[lmax:]) + lmax
+        if k.size:
+            out["free_motion_tracking_rms_m"] = _rms(col["x_s"][k] - col["x_m"][k - p_sh])
     v_m = col["v_m"]
     a_m = np.gradient(v_m, ts) if n > 2 else np.zeros(n)
     free &= np.isfinite(f_h) & np.isfinite(v_m)

@@ -173,3 +173,24 @@ def test_best_shift_equals_the_direct_search():
     b[10] = np.nan
     err2, sh2 = best_shift(a, b, 200)
     assert sh2 == sh and err2 == pytest.approx(err, rel=1e-3)
+
+
+def test_contact_and_free_motion_parts_of_the_tracking():
+    """The force error only in contact and the position error only in free motion, each at
+    the whole run's best shift: each part figure sees only its own error."""
+    ld = loaded()
+    rec = recording(ld, rtt=0.1)
+    t = rec[:, COL["t"]]
+    n = len(t)
+    touching = (t > 2.0) & (t < 5.0)
+    f_env = np.where(touching, -4.0, 0.0)
+    rec[:, COL["f_env"]] = f_env
+    rec[:, COL["f_h"]] = -f_env + np.where(touching, 0.2, 0.0)
+    x_m = np.full(n, 0.002)  # at rest: every shift alike, the first (0) is taken
+    rec[:, COL["x_m"]] = x_m
+    rec[:, COL["x_s"]] = x_m + np.where(touching, 0.0, 1e-4)
+    m = run_metrics(ld, rec, rtt=0.1)
+    assert m["force_tracking_shift_s"] == 0.0 and m["position_tracking_shift_s"] == 0.0
+    assert m["contact_force_tracking_rms_N"] == pytest.approx(0.2)
+    assert m["free_motion_tracking_rms_m"] == pytest.approx(1e-4)
+    assert m["force_tracking_rms_N"] < m["contact_force_tracking_rms_N"]

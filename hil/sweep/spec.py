@@ -24,6 +24,11 @@ A spec is a YAML file::
       - {metric: tracking_rms_shifted_m, x: delay, y: controller.kp, kind: heatmap}
       - {metric: max_abs_x_m, x: controller.kp, kind: line, where: {delay: sine}}
 
+A bilateral scenario (drives, operator, bilateral) is a base like any other: its keys are the
+axes (``bilateral.kp``, ``operator.hand_stiffness_N_per_m``, ``drives.slave``, ...) and each point
+resolves to a :class:`hil.bilateral.LoadedBilateral`; drive files named in a spec are relative
+to the spec.
+
 Every section is optional; the points are grid x points x random samples (each section that is
 absent counts once). Values are YAML, written as the scenario would write them; relative
 ``file:`` paths are relative to the spec. Each axis value is checked against the config schema

@@ -184,3 +184,17 @@ def test_bilateral_sweep_on_dask_gives_the_pool_table(tmp_path):
             engine.close()
     assert res.ran == 4 and res.errors == 0
     assert comparable(tmp_path / "dask") == comparable(tmp_path / "pool")
+
+
+def test_set_drive_files_are_relative_to_the_scenario_as_in_hil_run(tmp_path, capsys):
+    p = write(tmp_path, """\
+        base: bilateral1-no-delay
+        set: {duration_s: 0.5}
+        grid:
+          bilateral.kp: [900.0]
+        """)
+    out = tmp_path / "out"
+    assert main(["sweep", str(p), "--out", str(out), "--workers", "0", "--quiet", "--no-plots",
+                 "--set", "drives.slave=../drives/direct-thesis-motor.yaml"]) == 0, \
+        capsys.readouterr().err
+    assert rows(out)[0]["outcome"] == "completed"

@@ -532,6 +532,9 @@ def base_dict(spec: SweepSpec, extra: tuple[str, ...] = ()) -> dict:
         for text in extra:
             parts, value = parse_override(text)
             _set(data, parts, value)
+        drives = data.get("drives")
+        if isinstance(drives, dict):  # --set drives.*: relative to the scenario, as hil run
+            data["drives"] = _resolve_drives("drives", drives, Path(spec.base).parent)
         load_bilateral_data(copy.deepcopy(data), Path(spec.base).parent, (), spec.base)
         return data
     cfg = load_config(spec.base, list(extra))

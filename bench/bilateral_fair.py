@@ -60,8 +60,8 @@ ZETA = (0.5, 0.7, 1.0)
 KF_BILATERAL = 1.0
 #: remote force control: a_s = Kf (f_ref - f) / Mn - Kd v. Kd limits the approach speed; an
 #: uncompensated velocity loop under a round trip T is stable only for Kd T < pi/2, so the
-#: smallest Kd (4 1/s: Kd T = 1.2 at T = 0.3 s) satisfies it on every evaluation delay, the
-#: larger ones only with a predictor. Every method picks from the same nine pairs.
+#: smallest Kd (4 1/s: Kd T = 1.2 at T = 0.3 s) satisfies it on every evaluation delay, 15
+#: only up to 0.1 s, 60 on none (a predictor's gains). Every method picks from the same nine.
 KD_1_S = (4.0, 15.0, 60.0)
 KF_FORCE = (0.01, 0.1, 0.5)
 

@@ -39,9 +39,13 @@ cdef class MasterSide:
     cdef public bint hold_stale_feedback, feedback_stale
     cdef bint fb_seen
     cdef double x_fb_prev, v_fb_prev, y_f_fresh
+    cdef public double ho_a, ho_x, ho_v
+    cdef public int last_kind
+    cdef public bint ho_active
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil
     cdef double step(self, double x_fb, double v_fb, double x_ref, double v_ref,
                      double delay_s) noexcept nogil
+    cdef void _handover(self, double x_fb, double v_fb, double delay_s) noexcept nogil
     cdef void hold(self, Py_ssize_t cycles) noexcept nogil
 
 

@@ -101,12 +101,17 @@ class MasterSide:
     hv2: float
     hold_stale_feedback: bool  # y_f keeps its last fresh value while the feedback is held
     feedback_stale: bool  # this step's x_fb, v_fb were exactly the last step's (held)
+    ho_a: float  # handover offset decay coefficient (0: a kind switch is a step)
+    ho_x: float  # handover offset on the position prediction [m]
+    ho_v: float  # handover offset on the velocity prediction [m/s]
+    last_kind: int  # the kind of the last step
+    ho_active: bool  # a handover offset has been set
     def __init__(self, kind: int, ts: float, mass_kg: float, kp: float, kv: float,
                  cdob_cutoff_rad_s: float, history_s: float, velocity_cutoff_rad_s: float = ...,
                  match_velocity_filter: bool = ..., dither_N: float = ...,
                  seed: int = ...,
                  drift_cutoff_rad_s: float = ...,
-                 hold_stale_feedback: bool = ...) -> None: ...
+                 hold_stale_feedback: bool = ..., handover_s: float = ...) -> None: ...
     def reset(self) -> None: ...
     def model_history(self, delay_s: float) -> tuple[float, float]:
         """(x_m [m], v_m [m/s]) of the Smith model ``delay_s`` ago, interpolated."""

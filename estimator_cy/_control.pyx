@@ -150,13 +150,20 @@ cdef class MasterSide:
     the estimator's reconstruction, keeps its last fresh value instead of following the CDOB's
     decay on a frozen velocity (which correlates with any smooth ``u_f`` and gave false peaks
     at short lags after backward loss bursts); ``feedback_stale`` says which steps were held.
+
+    ``handover_s`` > 0: a bumpless switch of ``kind`` between none, smith, cdob and
+    smith_adaptive (the self-correcting Smith's safe start and CDOB fallback). At the first step
+    under the new kind the difference between the old kind's prediction and the new one's
+    (position [m] and velocity [m/s]) becomes an offset added to the prediction, so the
+    prediction and u are continuous across the switch; the offset then decays to zero as a
+    first-order low-pass with time constant ``handover_s`` [s]. 0: the switch is a step.
     """
 
     def __init__(self, int kind, double ts, double mass_kg, double kp, double kv,
                  double cdob_cutoff_rad_s, double history_s, double velocity_cutoff_rad_s=1000.0,
                  bint match_velocity_filter=True, double dither_N=0.0,
                  unsigned long long seed=0, double drift_cutoff_rad_s=0.0,
-                 bint hold_stale_feedback=True):
+                 bint hold_stale_feedback=True, double handover_s=0.0):
         if not KIND_NONE <= kind <= KIND_CDOB_TV:
             raise ValueError(f"kind must be 0..4, got {kind}")
         self.kind = kind
@@ -175,6 +182,7 @@ cdef class MasterSide:
         self.hp_a = lpf_coefficient(drift_cutoff_rad_s if drift_cutoff_rad_s > 0
                                     else CDOB_TV_CUTOFF_RAD_S, ts)
         self.rng = seed * <uint64_t>0x2545F4914F6CDD1D + <uint64_t>0x9E37
+        self.ho_a = lpf_coefficient(1.0 / handover_s, ts) if handover_s > 0 else 0.0
         self.hist_len = <Py_ssize_t>(history_s / ts) + 2
         self.hist_x = np.zeros(self.hist_len)
         self.hist_v = np.zeros(self.hist_len)
@@ -208,6 +216,9 @@ cdef class MasterSide:
         self.feedback_stale = False
         self.fb_seen = False
         self.x_fb_prev = self.v_fb_prev = self.y_f_fresh = 0.0
+        self.last_kind = self.kind
+        self.ho_x = self.ho_v = 0.0
+        self.ho_active = False
 
     cdef double history_at(self, double delay_samples, bint velocity) noexcept nogil:
         """Model position (or velocity) ``delay_samples`` samples ago, interpolated."""
@@ -295,6 +306,13 @@ cdef class MasterSide:
         else:
             self.x_pred = x_fb
             self.v_pred = v_fb
+        if self.kind != self.last_kind:
+            self._handover(x_fb, v_fb, delay_s)
+        if self.ho_active:
+            self.x_pred += self.ho_x
+            self.v_pred += self.ho_v
+            self.ho_x -= self.ho_a * self.ho_x
+            self.ho_v -= self.ho_a * self.ho_v
         self.u = self.mn * (self.kp * (x_ref - self.x_pred) + self.kv * (v_ref - self.v_pred))
         if self.dither_std > 0.0:
             # Persistent excitation for the delay estimator: a small seeded white force.
@@ -307,6 +325,31 @@ cdef class MasterSide:
         self.u_prev2 = self.u_prev
         self.u_prev = self.u
         return self.u
+
+    cdef void _handover(self, double x_fb, double v_fb, double delay_s) noexcept nogil:
+        """The first step under a new ``kind``: the old kind's prediction minus the new one's
+        is added to the offset (both kinds among none, smith, cdob, smith_adaptive, and
+        ``handover_s`` > 0; otherwise the switch is a step)."""
+        cdef int old = self.last_kind
+        cdef double xo, vo, dsamp
+        self.last_kind = self.kind
+        if self.ho_a <= 0.0 or old == KIND_CDOB_TV or self.kind == KIND_CDOB_TV:
+            return
+        if old == KIND_SMITH or old == KIND_SMITH_ADAPTIVE:
+            dsamp = delay_s / self.ts
+            xo = x_fb + self.x_m - self.history_at(dsamp, False)
+            vo = v_fb + self.v_m - self.history_at(dsamp, True)
+            if self.drift_a > 0.0:
+                xo += self.dv_est * delay_s
+        elif old == KIND_CDOB:
+            xo = x_fb + self.x_d
+            vo = v_fb + self.v_d
+        else:
+            xo = x_fb
+            vo = v_fb
+        self.ho_x += xo - self.x_pred
+        self.ho_v += vo - self.v_pred
+        self.ho_active = True
 
     cdef void hold(self, Py_ssize_t cycles) noexcept nogil:
         """Missed cycles: u was held; advance the models and the history over them."""

@@ -166,6 +166,27 @@ class LoopCore:
     @property
     def conf_hysteresis(self) -> float: ...
     @property
+    def safe_start(self) -> bool:
+        """smith_adaptive: the CDOB until the delay source is confirmed"""
+    @property
+    def start_active(self) -> bool:
+        """the CDOB stands in for the Smith now (safe start or re-confirmation)"""
+    @property
+    def confirm_cycles(self) -> int: ...
+    @property
+    def confirm_count(self) -> int: ...
+    @property
+    def handover_k(self) -> int:
+        """cycle of the first handover to the Smith, -1 before"""
+    @property
+    def handovers(self) -> int: ...
+    @property
+    def cdob_cycles(self) -> int:
+        """cycles the CDOB stood in for the Smith (safe start and fallback)"""
+    @property
+    def fallbacks(self) -> int:
+        """times the low-confidence policy fell back to the CDOB"""
+    @property
     def u_d(self) -> float: ...
     @property
     def x_init(self) -> float: ...

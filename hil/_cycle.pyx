@@ -285,6 +285,10 @@ cdef class LoopCore:
     cdef readonly Py_ssize_t low_conf_cycles, low_conf_count
     cdef readonly bint fallback_active, conf_armed
     cdef readonly double low_conf_below, conf_hysteresis
+    # safe start: the CDOB until the delay source is confirmed (and after a CDOB fallback)
+    cdef readonly bint safe_start, start_active
+    cdef readonly Py_ssize_t confirm_cycles, confirm_count, handover_k, handovers, cdob_cycles
+    cdef readonly Py_ssize_t fallbacks
     # link state
     cdef readonly double u_d, x_init
     cdef readonly int64_t applied_seq, echo_seq
@@ -354,6 +358,19 @@ cdef class LoopCore:
         self.low_conf_below = params.low_conf_below
         self.conf_hysteresis = params.confidence_hysteresis
         self.conf_armed = False
+        # the self-correcting Smith's safe start: the CDOB needs no delay; the Smith takes
+        # over once confirm_cycles consecutive delays have been accepted
+        self.safe_start = params.safe_start
+        self.start_active = self.safe_start
+        self.confirm_cycles = params.safe_start_confirm_cycles
+        self.confirm_count = 0
+        self.handover_k = -1
+        self.handovers = 0
+        self.cdob_cycles = 0
+        self.fallbacks = 0
+        if self.start_active:
+            self.master.kind = KIND_CDOB
+            self.master.last_kind = KIND_CDOB
         self.u_d = 0.0
         self.applied_seq = -1
         self.echo_seq = -1
@@ -527,20 +544,52 @@ cdef class LoopCore:
         if low and not self.fallback_active:
             if self.low_conf_policy == LOWCONF_CDOB:
                 self.fallback_active = True
+                self.fallbacks += 1
                 self.master.kind = KIND_CDOB
             elif self.low_conf_policy == LOWCONF_STOP and not self.stopped:
                 self.stopped = True
                 self.stop_code = STOP_CONFIDENCE
         elif not low and self.fallback_active and self.low_conf_policy == LOWCONF_CDOB:
             self.fallback_active = False
-            self.master.kind = KIND_SMITH_ADAPTIVE
+            if self.safe_start:
+                # the Smith takes over again as at the start: once confirmed
+                self.start_active = True
+                self.confirm_count = 0
+            else:
+                self.master.kind = KIND_SMITH_ADAPTIVE
+
+    cdef void _safe_start(self, CycleVars* cv, bint ok, double age_s) noexcept nogil:
+        """While the CDOB stands in for the Smith (safe start, or after a fallback): the
+        shaper follows every accepted delay without its rate limit (the start guess is never
+        used), and ``confirm_cycles`` consecutive accepted delays hand over to the Smith
+        (bumpless: :class:`MasterSide` ``handover_s``)."""
+        if self.start_active and not self.fallback_active:
+            if ok:
+                self.confirm_count += 1
+                self.shaper.value = self.shaper.target
+                self.shaper.output = self.shaper.value + age_s
+                cv.delay = self.shaper.output
+            else:
+                self.confirm_count = 0
+            if self.confirm_count >= self.confirm_cycles:
+                self.start_active = False
+                self.master.kind = KIND_SMITH_ADAPTIVE
+                self.handovers += 1
+                if self.handover_k < 0:
+                    self.handover_k = cv.k
+        if self.start_active or self.fallback_active:
+            self.cdob_cycles += 1
 
     cdef void _shape(self, CycleVars* cv) noexcept nogil:
         """The delay the master uses: shaped estimate (adaptive) or the fixed delay."""
+        cdef bint ok
         if self.adaptive:
             self._low_confidence(cv.accept)
+            ok = cv.accept and isfinite(cv.delay)
             # the feedback's age since it arrived is known here without any echo
             cv.delay = self.shaper.update(cv.delay, cv.accept, self.echo_age * self.ts)
+            if self.safe_start:
+                self._safe_start(cv, ok, self.echo_age * self.ts)
         else:
             if self.estimate:
                 self.shaper.update(cv.delay, cv.accept, self.echo_age * self.ts)

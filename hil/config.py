@@ -168,6 +168,14 @@ class ControllerConfig:
     drift_cutoff_rad_s: float = num(0.0, 0.0, unit="rad/s",
                                     doc="Smith: correct a plant/model velocity offset, 0 = off; "
                                         "cdob_tv: its high-pass corner, 0 = 0.3 rad/s")
+    # smith_adaptive: cdob runs the CDOB (it needs no delay) until the delay source is
+    # confirmed, and again after a CDOB fallback; none: the Smith from smith_delay_s at once
+    safe_start: Literal["cdob", "none"] = "cdob"
+    safe_start_confirm_s: float = num(0.05, 0.0, MAX_SPAN_S, unit="s",
+                                      doc="safe start: the Smith takes over after this long "
+                                          "of consecutive accepted delays")
+    handover_s: float = num(0.1, 0.0, MAX_SPAN_S, unit="s",
+                            doc="time constant of the bumpless CDOB/Smith switch, 0 = a step")
 
 
 @dataclass(frozen=True)

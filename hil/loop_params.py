@@ -62,6 +62,8 @@ class LoopParams:
     low_conf_below: float  # shaper confidence below this: low confidence (0: off)
     confidence_hysteresis: float
     x_init_m: float  # position assumed before the first feedback arrives
+    safe_start: bool  # smith_adaptive: the CDOB until the delay source is confirmed
+    safe_start_confirm_cycles: int  # consecutive accepted delays that confirm it
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,6 +115,8 @@ def loop_params(cfg) -> LoopParams:
         low_conf_below=s.low_confidence_below if adaptive else 0.0,
         confidence_hysteresis=CONFIDENCE_HYSTERESIS,
         x_init_m=cfg.plant.initial_position_m,
+        safe_start=adaptive and c.safe_start == "cdob",
+        safe_start_confirm_cycles=max(1, cycles_of(c.safe_start_confirm_s, ts)),
     )
 
 

@@ -292,7 +292,7 @@ class Session:
         self.master = MasterSide(KINDS[c.kind], ts, c.mass_kg, c.kp, c.kv, c.cdob_cutoff_rad_s,
                                  c.history_s, r.velocity_cutoff_rad_s, e.match_velocity_filter,
                                  e.excitation_N if estimating else 0.0, cfg.seed,
-                                 c.drift_cutoff_rad_s)
+                                 c.drift_cutoff_rad_s, handover_s=c.handover_s)
         self.shaper = DelayShaper(c.smith_delay_s, e.max_rate_s_per_s, ts, e.min_lag_s,
                                   min(e.max_lag_s, c.history_s),
                                   age_window=estimator_cycles(cfg).window_cycles
@@ -569,12 +569,24 @@ class Session:
                         "link": self.link.stats(), "realtime_warnings": rt_warnings,
                         "arming": self.arming,
                         "fallback_to_cdob": bool(self.core.fallback_active),
+                        "safe_start": self._safe_start_summary(),
                         "drive_stats": self._drive_stats(),
                         "finished_unix": time.time()})
         summary.update({k: m[k] for k in ("tracking_rms_m", "tracking_rms_shifted_m",
                                           "max_abs_x_m", "cycles", "sample_time_s", "wall_s")})
         return summary
 
+
+    def _safe_start_summary(self) -> dict:
+        """The self-correcting Smith's safe start: the mode (None when the controller is not
+        smith_adaptive), when the Smith first took over [s] (None: never), how often, how
+        long the CDOB stood in for it [s] (start and fallbacks), and how often the
+        low-confidence policy fell back to the CDOB."""
+        core, ts, c = self.core, self.cfg.sample_time_s, self.cfg.controller
+        return {"mode": c.safe_start if c.kind == "smith_adaptive" else None,
+                "handover_s": core.handover_k * ts if core.handover_k >= 0 else None,
+                "handovers": int(core.handovers), "cdob_s": core.cdob_cycles * ts,
+                "fallbacks": int(core.fallbacks)}
 
     def _drive_stats(self) -> dict:
         """The backend's own counters (CAN cycles/late TPDOs, serial CRC errors, ...)."""

@@ -645,10 +645,14 @@ def test_low_confidence_below_a_threshold_falls_back_to_cdob_and_returns():
     s, res = _run("thesis9a-contact-constant", "safety.low_confidence=cdob", "duration_s=12",
                   "safety.low_confidence_below=0.5", "safety.low_confidence_after_s=100")
     assert res.outcome == "completed"
-    assert res.summary["fallback_to_cdob"] is True
+    # the contact phases bring the confidence down: the CDOB stood in, more than once
+    assert res.summary["safe_start"]["fallbacks"] >= 2
+    assert res.summary["fallback_to_cdob"] == s.core.fallback_active
     conf = s.rec[:, ALL_COLUMNS.index("confidence")]
-    # back to the Smith predictor once the confidence is 0.1 above the threshold
+    # back to the Smith predictor once the confidence is 0.1 above the threshold (and, with
+    # the default safe start, the delay confirmed again: a handover after each fallback)
     assert conf.max() > 0.6 and s.core.fallback_active == (conf[-1] < 0.6)
+    assert res.summary["safe_start"]["handovers"] >= res.summary["safe_start"]["fallbacks"]
 
 
 # ---------------------------------------------------------------------------- consensus of two windows

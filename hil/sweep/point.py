@@ -18,7 +18,7 @@ from typing import Any
 from hil.config import RunConfig
 
 #: run.json sections flattened into the table (``metrics.tracking_rms_m``, ``link.forward.sent``)
-SECTIONS = ("metrics", "estimator", "reaction_force", "timing", "link")
+SECTIONS = ("metrics", "estimator", "reaction_force", "timing", "link", "safe_start")
 #: run.json top-level values copied as they are
 SCALARS = ("fallback_to_cdob",)
 #: config sections that do not change what a lockstep session computes (left out of the key)

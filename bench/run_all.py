@@ -5,7 +5,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SCRIPTS = ["loop_speed.py", "estimator.py", "quality.py", "can_cycles.py", "serial_cycles.py",
-           "realtime_clock.py", "sweep.py"]
+           "realtime_clock.py", "sweep.py", "start_guess.py"]
 
 failed = []
 for name in SCRIPTS:

@@ -113,3 +113,16 @@ def test_no_switch_no_offset():
     a, b = MasterSide(*args, handover_s=0.1), MasterSide(*args)
     assert np.array_equal(_drive(a, 500), _drive(b, 500))
     assert not a.ho_active
+
+
+def test_the_start_guess_sweep_spec_covers_a_quarter_to_four_times_each_round_trip():
+    from pathlib import Path
+
+    from hil.sweep.spec import load_spec
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "configs/sweeps/start-guess.yaml")
+    assert spec.n_points == 2 * 6 * 12
+    guesses = next(a for a in spec.grid if a.name == "controller.smith_delay_s")
+    values = [v.overrides[0][1] for v in guesses.values]
+    for rtt in (0.05, 0.1, 0.2, 0.3):
+        assert 0.25 * rtt in values and 4 * rtt in values

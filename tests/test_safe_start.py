@@ -126,3 +126,18 @@ def test_the_start_guess_sweep_spec_covers_a_quarter_to_four_times_each_round_tr
     values = [v.overrides[0][1] for v in guesses.values]
     for rtt in (0.05, 0.1, 0.2, 0.3):
         assert 0.25 * rtt in values and 4 * rtt in values
+
+
+def test_trace_replay_on_a_trace_starting_near_a_tenth_of_a_second(tmp_path):
+    # trace-replay's start guess is 0.19 s; this family trace starts at 0.106 s
+    from hil.traces import generate
+
+    trace = generate("drift", 1, duration_s=7.0)
+    assert abs(float(trace.rtt[0]) - 0.10) < 0.01
+    path = trace.write_csv(tmp_path / "drift-1.csv")
+    link = f"link.round_trip={{kind: trace, file: {path}}}"
+    _, off = run(link, "duration_s=6", "controller.safe_start=none", name="trace-replay")
+    assert off.outcome == "safety_stop" and off.stop_reason.startswith("soft_position_limit")
+    _, on = run(link, "duration_s=6", name="trace-replay")
+    assert on.outcome == "completed", on.stop_reason
+    assert on.summary["metrics"]["tracking_rms_shifted_m"] < 1e-3

@@ -78,14 +78,36 @@ def sub(factory: Any) -> Any:
 
 
 @dataclass(frozen=True)
+class WallPoint:
+    """One point of a moving contact surface: at ``t_s`` the surface is at ``position_m``."""
+
+    t_s: float = num(0.0, 0.0, unit="s")
+    position_m: float = num(0.0, unit="m")
+
+
+@dataclass(frozen=True)
 class ContactConfig:
-    """One-sided spring-damper object the motor can touch."""
+    """One-sided spring-damper object the motor can touch; it may move and change stiffness
+    during the run (evaluated once per period, :class:`virtual_servo.Plant`)."""
 
     enabled: bool = False
-    position_m: float = num(0.008, unit="m", doc="surface position")
+    position_m: float = num(0.008, unit="m", doc="surface position (at t = 0)")
     stiffness_N_per_m: float = num(2000.0, 0.0, unit="N/m")
-    damping_Ns_per_m: float = num(20.0, 0.0, unit="N s/m")
+    damping_Ns_per_m: float = num(20.0, 0.0, unit="N s/m",
+                                  doc="on the velocity relative to the surface")
     side: int = num(1, -1, 1, doc="+1: resists motion beyond the surface in +x; -1: in -x")
+    path: tuple = field(default=(), metadata={
+        "item": WallPoint, "doc": "moving surface: piecewise linear from (0, position_m) through "
+                                  "these points, held after the last"})
+    motion_amplitude_m: float = num(0.0, 0.0, unit="m", doc="moving surface: a sine on the path")
+    motion_frequency_hz: float = num(0.0, 0.0, unit="Hz")
+    motion_phase_rad: float = num(0.0, unit="rad")
+    stiffness_after_N_per_m: Optional[float] = field(
+        default=None, metadata=_rng(0.0, unit="N/m", doc="the stiffness from stiffness_change_s "
+                                                          "on (none: constant)"))
+    stiffness_change_s: float = num(0.0, 0.0, unit="s")
+    stiffness_ramp_s: float = num(0.0, 0.0, unit="s",
+                                  doc="the change is linear over this long (0: a step)")
 
 
 @dataclass(frozen=True)
@@ -740,8 +762,21 @@ def validate(cfg: RunConfig, origin_of=lambda key: None) -> None:
         fail(blame("plant.initial_position_m", "safety.min_position_m", "safety.max_position_m"),
              "starts outside the soft position limits")
     _check_reference(cfg, t_end, fail, blame)
+    check_contact(cfg.plant.contact, "plant.contact", ts, fail)
     _check_drive(cfg, fail, blame)
     _check_memory(cfg, fail, blame)
+
+
+def check_contact(c: ContactConfig, key: str, ts: float, fail) -> None:
+    """The contact profile: path times not decreasing, the motion below the Nyquist
+    frequency of the period ``ts`` [s]; ``fail(key, message)`` for the first problem."""
+    times = [p.t_s for p in c.path]
+    for i in range(1, len(times)):
+        if times[i] < times[i - 1]:
+            fail(f"{key}.path[{i}].t_s", f"must not be earlier than the point before it "
+                                         f"({times[i - 1]:g} s)")
+    if c.motion_amplitude_m > 0.0 and c.motion_frequency_hz >= 0.5 / ts:
+        fail(f"{key}.motion_frequency_hz", _above_nyquist(c.motion_frequency_hz, ts))
 
 
 def _above_nyquist(frequency_hz: float, ts: float) -> str:

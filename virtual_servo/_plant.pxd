@@ -9,6 +9,15 @@ cdef class Plant:
     cdef public bint contact_enabled
     cdef public double contact_position, contact_stiffness, contact_damping
     cdef public int contact_side, substeps
+    # the contact's profile in time: a moving surface (path, sine), a stiffness change
+    cdef public double contact_velocity, contact_position0, contact_stiffness0
+    cdef public double motion_amplitude, motion_frequency, motion_phase
+    cdef public double stiffness_after, stiffness_change_t, stiffness_ramp
+    cdef public bint contact_profile, stiffness_changes
+    cdef double[::1] _path_t
+    cdef double[::1] _path_x
+    cdef Py_ssize_t _path_n, _path_i
+    cdef public long long periods
     cdef public double x, v, t
     cdef public double applied_force, contact_force, bias_now, friction_now
     cdef public bint saturated
@@ -20,6 +29,7 @@ cdef class Plant:
 
     cdef double _bias(self, double x) noexcept nogil
     cdef double _contact(self, double x, double v) noexcept nogil
+    cdef void _contact_at_period(self) noexcept nogil
     cdef void advance(self, double force_cmd) noexcept nogil
     cdef double encoder_position(self) noexcept nogil
     cpdef void step(self, double force_cmd)

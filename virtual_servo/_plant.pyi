@@ -21,6 +21,18 @@ class Plant:
     contact_stiffness: float  # [N/m]
     contact_damping: float  # [N s/m]
     contact_side: int  # +1 or -1
+    contact_velocity: float  # surface velocity [m/s] (a moving surface)
+    contact_position0: float  # surface at t = 0 [m]
+    contact_stiffness0: float  # stiffness before a change [N/m]
+    motion_amplitude: float  # surface sine [m]
+    motion_frequency: float  # [Hz]
+    motion_phase: float  # [rad]
+    stiffness_after: float  # [N/m]
+    stiffness_change_t: float  # [s]
+    stiffness_ramp: float  # [s]
+    contact_profile: bool  # the contact changes in time
+    stiffness_changes: bool
+    periods: int  # periods advanced since reset
     substeps: int
     x: float  # true position [m]
     v: float  # true velocity [m/s]
@@ -36,7 +48,11 @@ class Plant:
                  encoder_resolution: float = ..., force_noise_std: float = ..., substeps: int = ...,
                  contact_enabled: bool = ..., contact_position: float = ...,
                  contact_stiffness: float = ..., contact_damping: float = ..., contact_side: int = ...,
-                 x0: float = ..., v0: float = ..., seed: int = ...) -> None: ...
+                 x0: float = ..., v0: float = ..., seed: int = ...,
+                 contact_path: object = ..., motion_amplitude: float = ...,
+                 motion_frequency: float = ..., motion_phase: float = ...,
+                 stiffness_after: float | None = ..., stiffness_change_t: float = ...,
+                 stiffness_ramp: float = ...) -> None: ...
     def reset(self) -> None: ...
     def step(self, force_cmd: float) -> None: ...
     def step_many(self, forces: np.ndarray) -> None:

@@ -7,9 +7,10 @@ Within a sub-step the linear part (mass and viscous friction under a constant fo
 exactly; the nonlinear forces (magnet bias ripple, Coulomb friction, contact) are held at their
 value at the start of the sub-step.
 """
-from libc.math cimport sin, exp, fabs, floor, M_PI, isfinite, NAN, signbit
+from libc.math cimport sin, cos, exp, fabs, floor, M_PI, isfinite, NAN, signbit
 from libc.stdint cimport uint64_t, int64_t
 from estimator_cy._rng cimport gauss
+import numpy as np
 
 
 cdef class Plant:
@@ -18,6 +19,14 @@ cdef class Plant:
     Forces act along +x. The contact object is a one-sided spring-damper whose surface is at
     ``contact_position_m``; ``contact_side`` +1 means it resists motion beyond the surface in +x,
     -1 in -x. It only pushes, never pulls.
+
+    The contact may change in time, evaluated once per period at t = periods x ts and held
+    over the period: a moving surface (``contact_path``: (t [s], position [m]) points,
+    piecewise linear from (0, ``contact_position``), held after the last; plus
+    ``motion_amplitude`` [m] x sin(2 pi ``motion_frequency`` [Hz] t + ``motion_phase`` [rad])),
+    whose velocity enters the damper (it acts on the velocity relative to the surface), and a
+    stiffness that changes from ``contact_stiffness`` to ``stiffness_after`` [N/m] at
+    ``stiffness_change_t`` [s], linearly over ``stiffness_ramp`` [s] (a step when 0).
     """
     # attributes and C methods: declared in _plant.pxd
 
@@ -32,7 +41,10 @@ cdef class Plant:
                  double encoder_resolution=0.0, double force_noise_std=0.0, int substeps=1,
                  bint contact_enabled=False, double contact_position=0.0,
                  double contact_stiffness=0.0, double contact_damping=0.0, int contact_side=1,
-                 double x0=0.0, double v0=0.0, unsigned long long seed=0):
+                 double x0=0.0, double v0=0.0, unsigned long long seed=0, contact_path=(),
+                 double motion_amplitude=0.0, double motion_frequency=0.0,
+                 double motion_phase=0.0, stiffness_after=None, double stiffness_change_t=0.0,
+                 double stiffness_ramp=0.0):
         if not (ts > 0.0):
             raise ValueError(f"ts must be > 0 s, got {ts}")
         if not (mass > 0.0):
@@ -61,6 +73,23 @@ cdef class Plant:
         self.contact_stiffness = contact_stiffness
         self.contact_damping = contact_damping
         self.contact_side = contact_side
+        self.contact_position0 = contact_position
+        self.contact_stiffness0 = contact_stiffness
+        path = np.asarray(contact_path, dtype=float).reshape(-1, 2)
+        if path.shape[0] and (np.diff(path[:, 0]) < 0).any() or (path[:, 0] < 0).any():
+            raise ValueError("contact_path: the times must be >= 0 s and must not decrease")
+        self._path_t = np.ascontiguousarray(path[:, 0]) if path.shape[0] else np.zeros(1)
+        self._path_x = np.ascontiguousarray(path[:, 1]) if path.shape[0] else np.zeros(1)
+        self._path_n = path.shape[0]
+        self.motion_amplitude = motion_amplitude
+        self.motion_frequency = motion_frequency
+        self.motion_phase = motion_phase
+        self.stiffness_changes = stiffness_after is not None
+        self.stiffness_after = contact_stiffness if stiffness_after is None else stiffness_after
+        self.stiffness_change_t = stiffness_change_t
+        self.stiffness_ramp = stiffness_ramp
+        self.contact_profile = (self._path_n > 0 or motion_amplitude != 0.0
+                                or self.stiffness_changes)
         self._x0 = x0
         self._v0 = v0
         self._seed = seed
@@ -76,6 +105,11 @@ cdef class Plant:
         self._rng = self._seed * <uint64_t>0x2545F4914F6CDD1D + <uint64_t>1
         self._sin_arg = NAN
         self._exp_arg = NAN
+        self.periods = 0
+        self._path_i = 0
+        self.contact_velocity = 0.0
+        if self.contact_profile:
+            self._contact_at_period()
         # the forces at the initial state (a plant may start inside the contact object)
         self.bias_now = self._bias(self.x)
         self.contact_force = self._contact(self.x, self.v)
@@ -99,10 +133,49 @@ cdef class Plant:
         pen = (x - self.contact_position) * self.contact_side
         if pen <= 0.0:
             return 0.0
-        f = self.contact_stiffness * pen + self.contact_damping * v * self.contact_side
+        f = self.contact_stiffness * pen + self.contact_damping * (
+            v - self.contact_velocity) * self.contact_side
         if f < 0.0:
             f = 0.0
         return -self.contact_side * f
+
+    cdef void _contact_at_period(self) noexcept nogil:
+        """The surface position [m], velocity [m/s] and stiffness [N/m] at t = periods ts."""
+        cdef double t = self.periods * self.ts
+        cdef double x = self.contact_position0, vel = 0.0, t0, x0, t1, x1, w
+        cdef Py_ssize_t i, n = self._path_n
+        if n > 0:
+            # t only rises between resets: a cursor instead of a search
+            while self._path_i < n and self._path_t[self._path_i] <= t:
+                self._path_i += 1
+            i = self._path_i
+            if i >= n:
+                x = self._path_x[n - 1]
+            else:
+                t0 = self._path_t[i - 1] if i > 0 else 0.0
+                x0 = self._path_x[i - 1] if i > 0 else self.contact_position0
+                t1 = self._path_t[i]
+                x1 = self._path_x[i]
+                if t1 <= t0:
+                    x = x1
+                else:
+                    vel = (x1 - x0) / (t1 - t0)
+                    x = x0 + vel * (t - t0)
+        if self.motion_amplitude != 0.0:
+            w = 2.0 * M_PI * self.motion_frequency
+            x += self.motion_amplitude * sin(w * t + self.motion_phase)
+            vel += self.motion_amplitude * w * cos(w * t + self.motion_phase)
+        self.contact_position = x
+        self.contact_velocity = vel
+        if self.stiffness_changes:
+            if t < self.stiffness_change_t:
+                self.contact_stiffness = self.contact_stiffness0
+            elif self.stiffness_ramp <= 0.0 or t >= self.stiffness_change_t + self.stiffness_ramp:
+                self.contact_stiffness = self.stiffness_after
+            else:
+                self.contact_stiffness = self.contact_stiffness0 + (
+                    self.stiffness_after - self.contact_stiffness0) * (
+                        t - self.stiffness_change_t) / self.stiffness_ramp
 
     cpdef void step(self, double force_cmd):
         """Advance one period ``ts`` with the commanded motor force ``force_cmd`` [N]."""
@@ -154,6 +227,9 @@ cdef class Plant:
                 self.x += self.v * h + 0.5 * ftot / m * h * h
                 self.v += ftot / m * h
         self.t += self.ts
+        self.periods += 1
+        if self.contact_profile:
+            self._contact_at_period()
         self.bias_now = self._bias(self.x)
         self.contact_force = self._contact(self.x, self.v)
         self.friction_now = -b * self.v

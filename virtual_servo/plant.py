@@ -16,6 +16,11 @@ def plant_from_config(plant_cfg, sample_time_s: float, seed: int = 0) -> Plant:
         contact_position=c.contact.position_m, contact_stiffness=c.contact.stiffness_N_per_m,
         contact_damping=c.contact.damping_Ns_per_m, contact_side=c.contact.side,
         x0=c.initial_position_m, seed=seed,
+        contact_path=[(p.t_s, p.position_m) for p in c.contact.path],
+        motion_amplitude=c.contact.motion_amplitude_m,
+        motion_frequency=c.contact.motion_frequency_hz, motion_phase=c.contact.motion_phase_rad,
+        stiffness_after=c.contact.stiffness_after_N_per_m,
+        stiffness_change_t=c.contact.stiffness_change_s, stiffness_ramp=c.contact.stiffness_ramp_s,
     )
 
 

@@ -97,7 +97,12 @@ def run_cycles(loop, should_stop):
     cdef double fused_age = c.fused_max_age_s, t_rx = NAN
     cdef double thr = c.contact_threshold_N
     cdef double side = cfg.environment.side
-    cdef double xe_true = cfg.environment.position_m
+    # per cycle, from the loop: the true surface position [m], the force reference [N], the
+    # slave's force-sensor noise [N]
+    cdef double[::1] xe_true = loop.xe_true
+    cdef double[::1] f_refs = loop.f_ref
+    cdef bint fs_noisy = loop.fs_noise is not None
+    cdef double[::1] fs_noise = loop.fs_noise if fs_noisy else np.zeros(1)
     cdef bint env_enabled = cfg.environment.enabled
     cdef double max_jump = cfg.estimator.max_jump_s
     cdef double m_lo = m.lo, m_hi = m.hi, s_lo = s.lo, s_hi = s.hi
@@ -105,9 +110,6 @@ def run_cycles(loop, should_stop):
     cdef double mdamp = c.master_damping_1_s, kd = c.force_damping_1_s
     cdef double mcorr = c.model_correction_rad_s
     cdef double x_m0 = loop.x_m0
-    # the force reference
-    fr = c.force_reference
-    cdef double fr_f = fr.f_ref_N, fr_t0 = fr.ramp_start_s, fr_ramp = fr.ramp_s
     # the operator: (t, x) points from (0, x_m0), a cursor instead of a bisection (t rises)
     op = loop.op
     cdef bint op_none = op.kind == "none"
@@ -200,6 +202,8 @@ def run_cycles(loop, should_stop):
             v_s = rs.v
             fh_m = -rm.f_ext_est
             fh_s = -rs.f_ext_est
+            if fs_noisy:
+                fh_s = fh_s + fs_noise[k]
             # ---- slave side: the master's packet, the slave's control, the feedback
             if fwd_receive(t):
                 rxm0, rxm1, rxm2, rxm3, rxm4 = (fwd_out[0], fwd_out[1], fwd_out[2],
@@ -345,12 +349,7 @@ def run_cycles(loop, should_stop):
                 a_model = kp * (x_m - x_mod) + kv * (v_m - v_mod)
             else:
                 a_m = kp * (x_m0 - x_m) - kv * v_m
-                if t < fr_t0:
-                    f_ref = 0.0
-                elif fr_ramp <= 0 or t >= fr_t0 + fr_ramp:
-                    f_ref = fr_f
-                else:
-                    f_ref = fr_f * (t - fr_t0) / fr_ramp
+                f_ref = f_refs[k]
                 a_model = kf * (f_ref - side * fpred) / mn * side - kd * vp
                 u_s_cmd = mn * a_model
             if has_mrob:
@@ -432,7 +431,7 @@ def run_cycles(loop, should_stop):
             rec[k, 19] = delay
             rec[k, 20] = rxs5
             if env_enabled:
-                g = side * (x_s - xe_true)
+                g = side * (x_s - xe_true[k])
                 rec[k, 21] = g if g > 0.0 else 0.0
             else:
                 rec[k, 21] = 0.0

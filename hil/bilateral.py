@@ -40,11 +40,13 @@ from hil.config import (
     _origin_for,
     _read_with_includes,
     build,
+    check_contact,
     num,
     parse_override,
     validate,
 )
 from hil.link import one_way_delays
+from hil.trajectory import contact_profile
 from hil.yamlsource import Origin, SourceMap
 
 ARCHITECTURES = ("four_channel", "position_force", "force")
@@ -62,6 +64,8 @@ COL = {name: i for i, name in enumerate(COLUMNS)}
 FWD_WIDTH = 5
 # backward packet: x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e
 BWD_WIDTH = 8
+#: the seed stream of the slave's force-sensor noise (numpy SeedSequence [seed, this])
+FORCE_NOISE_STREAM = 0x5E45
 
 
 # --------------------------------------------------------------------------------------------
@@ -100,12 +104,42 @@ class OperatorConfig:
 
 
 @dataclass(frozen=True)
-class ForceReferenceConfig:
-    """Remote force control: ramp to ``f_ref_N`` (+ toward the wall) from ``ramp_start_s``."""
+class ForceStep:
+    """One step of a stepped force reference: from ``t_s`` on the reference is ``f_N``."""
 
+    t_s: float = num(0.0, 0.0, unit="s")
+    f_N: float = num(0.0, unit="N")
+
+
+@dataclass(frozen=True)
+class ForceReferenceConfig:
+    """Remote force control's reference (+ toward the wall), per cycle
+    (:func:`force_reference_array`): ``ramp``, 0 then a linear ramp from ``ramp_start_s`` over
+    ``ramp_s`` to ``f_ref_N``; ``sine``, that ramp, then ``amplitude_N`` sin(2 pi
+    ``frequency_hz`` (t - ramp end) + ``phase_rad``) added; ``steps``, 0 before the first step,
+    then each step's ``f_N`` from its ``t_s`` on."""
+
+    kind: Literal["ramp", "sine", "steps"] = "ramp"
     f_ref_N: float = num(5.0, unit="N")
     ramp_start_s: float = num(0.5, 0.0, unit="s")
     ramp_s: float = num(0.5, 0.0, unit="s")
+    amplitude_N: float = num(0.0, 0.0, unit="N", doc="sine: amplitude about f_ref_N")
+    frequency_hz: float = num(0.5, 0.0, unit="Hz", doc="sine")
+    phase_rad: float = num(0.0, unit="rad", doc="sine: phase at the ramp's end")
+    steps: tuple = field(default=(), metadata={"item": ForceStep, "doc": "steps: (t_s, f_N)"})
+
+
+@dataclass(frozen=True)
+class SlaveSensingConfig:
+    """What the slave measures, impaired on purpose (benchmark scenarios)."""
+
+    force_noise_N: float = num(0.0, 0.0, unit="N",
+                               doc="std of a seeded white noise on the slave's measured force "
+                                   "(the RFOB output f̂_s: control, packets, RLS)")
+    bias_model_error: float = num(0.0, -1.0, 10.0,
+                                  doc="the slave RFOB's identified bias and ripple are the "
+                                      "plant's true ones times (1 + this); 0: the drive "
+                                      "file's robot.rfob as it is")
 
 
 @dataclass(frozen=True)
@@ -161,6 +195,7 @@ class BilateralConfig:
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     #: wall-clock settings (``clock: realtime``), as a single-axis run's
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    slave_sensing: SlaveSensingConfig = field(default_factory=SlaveSensingConfig)
 
     @property
     def cycles(self) -> int:
@@ -220,6 +255,7 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
     if any(b < a for a, b in itertools.pairwise(times)):
         raise ConfigError("the phases' t_s must not decrease (approach, contact, push, hold, "
                           "release)", "operator", _origin_for(data, "operator"))
+    _check_knobs(cfg, data)
     # the link and the estimator are checked as a single-axis run's (on the master's axis)
     shared = {k: data[k] for k in ("link", "estimator") if k in data}
     axes = [_axis_config(cfg, role, path.parent, _origin_for(data, f"drives.{role}"),
@@ -232,6 +268,33 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
         raise ConfigError("longer than the run", "estimator.window_s",
                           _origin_for(data, "estimator"))
     return LoadedBilateral(cfg, axes[0], axes[1], str(path))
+
+
+def _check_knobs(cfg: BilateralConfig, data: SourceMap) -> None:
+    """The environment's profile and the force reference: times not decreasing, sines
+    below the Nyquist frequency; the error names the key and its line."""
+    def fail(key: str, msg: str) -> None:
+        raise ConfigError(msg, key, _origin_for(data, key))
+
+    ts = cfg.sample_time_s
+    check_contact(cfg.environment, "environment", ts, fail)
+    fr = cfg.bilateral.force_reference
+    key = "bilateral.force_reference"
+    if fr.kind == "steps" and not fr.steps:
+        fail(f"{key}.steps", "a steps reference needs at least one step {t_s, f_N}")
+    for i in range(1, len(fr.steps)):
+        if fr.steps[i].t_s < fr.steps[i - 1].t_s:
+            fail(f"{key}.steps[{i}].t_s", f"must not be earlier than the step before it "
+                                          f"({fr.steps[i - 1].t_s:g} s)")
+    if fr.kind == "sine" and fr.amplitude_N > 0 and fr.frequency_hz >= 0.5 / ts:
+        fail(f"{key}.frequency_hz", f"{fr.frequency_hz:g} Hz is at or above the Nyquist "
+                                    f"frequency 1/(2 Ts) = {0.5 / ts:g} Hz")
+
+
+#: the environment's keys a slave drive file's plant.contact takes from the scenario
+ENVIRONMENT_KEYS = ("enabled", "position_m", "stiffness_N_per_m", "damping_Ns_per_m", "side",
+                    "motion_amplitude_m", "motion_frequency_hz", "motion_phase_rad",
+                    "stiffness_after_N_per_m", "stiffness_change_s", "stiffness_ramp_s")
 
 
 def _axis_config(cfg: BilateralConfig, role: str, base: Path, origin: Origin | None,
@@ -260,9 +323,10 @@ def _axis_config(cfg: BilateralConfig, role: str, base: Path, origin: Origin | N
     if role == "slave":
         env = SourceMap(origin=own.origin)
         # a SourceMap, so that it merges over a contact the drive file holds (a servo's wall)
-        env["contact"] = SourceMap({f: getattr(cfg.environment, f) for f in
-                                    ("enabled", "position_m", "stiffness_N_per_m",
-                                     "damping_Ns_per_m", "side")}, origin=own.origin)
+        contact = {f: getattr(cfg.environment, f) for f in ENVIRONMENT_KEYS}
+        contact["path"] = [{"t_s": p.t_s, "position_m": p.position_m}
+                           for p in cfg.environment.path]
+        env["contact"] = SourceMap(contact, origin=own.origin)
         plant = SourceMap(origin=own.origin)
         plant["plant"] = env
         merged = _deep_merge(merged, plant)
@@ -363,12 +427,35 @@ class Operator:
 
 
 def force_reference(fr: ForceReferenceConfig, t: float) -> float:
-    """f_ref(t) [N]: 0, a linear ramp from ramp_start_s over ramp_s, then f_ref_N."""
-    if t < fr.ramp_start_s:
-        return 0.0
-    if fr.ramp_s <= 0 or t >= fr.ramp_start_s + fr.ramp_s:
-        return fr.f_ref_N
-    return fr.f_ref_N * (t - fr.ramp_start_s) / fr.ramp_s
+    """f_ref(t) [N] at one time t [s] (:func:`force_reference_array`)."""
+    return float(force_reference_array(fr, np.array([t]))[0])
+
+
+def force_reference_array(fr: ForceReferenceConfig, t: np.ndarray) -> np.ndarray:
+    """f_ref [N] at the times ``t`` [s] (the loop's cycles k ts): see
+    :class:`ForceReferenceConfig`."""
+    t = np.asarray(t, dtype=float)
+    if fr.kind == "steps":
+        st = np.array([s.t_s for s in fr.steps])
+        sf = np.array([s.f_N for s in fr.steps])
+        i = np.searchsorted(st, t, side="right")
+        return np.where(i > 0, sf[np.maximum(i - 1, 0)], 0.0)
+    t0, ramp, f = fr.ramp_start_s, fr.ramp_s, fr.f_ref_N
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(t < t0, 0.0, np.where((ramp <= 0) | (t >= t0 + ramp), f,
+                                             f * (t - t0) / ramp))
+    if fr.kind == "sine" and fr.amplitude_N != 0.0:
+        end = t0 + ramp
+        out = np.where(t >= end, out + fr.amplitude_N * np.sin(
+            2.0 * np.pi * fr.frequency_hz * (t - end) + fr.phase_rad), out)
+    return out
+
+
+def force_reference_settled_s(fr: ForceReferenceConfig) -> float:
+    """When the reference has reached its set-point [s]: the ramp's end, or the first step."""
+    if fr.kind == "steps":
+        return fr.steps[0].t_s
+    return fr.ramp_start_s + fr.ramp_s
 
 
 class EnvironmentRLS:
@@ -499,6 +586,14 @@ class BilateralLoop:
             r = loaded.slave.robot
             self.model_robot = RobotSide(ts, r.mass_kg, r.velocity_cutoff_rad_s,
                                          r.dob_cutoff_rad_s, r.dob)
+        # per cycle, computed here and read by the loop: the force reference [N], the true
+        # surface position [m] (penetration), the slave's force-sensor noise [N] (or None)
+        tk = np.arange(self.n) * ts
+        self.f_ref = np.ascontiguousarray(force_reference_array(c.force_reference, tk))
+        self.xe_true = np.ascontiguousarray(contact_profile(cfg.environment, tk)[0])
+        noise = cfg.slave_sensing.force_noise_N
+        self.fs_noise = None if noise <= 0.0 else np.ascontiguousarray(
+            np.random.default_rng([cfg.seed, FORCE_NOISE_STREAM]).normal(0.0, noise, self.n))
         self.rec = np.full((self.n, len(COLUMNS)), np.nan)
         self.first_valid_s = math.nan
         self.rows = 0
@@ -552,11 +647,11 @@ def metrics(loaded: LoadedBilateral, rec: np.ndarray, d1: np.ndarray, d2: np.nda
     peak = _max_abs(f_env) or 0.0
     out["peak_contact_force_N"] = peak
     if cfg.bilateral.architecture == "force":
-        fr = np.array([force_reference(cfg.bilateral.force_reference, t) for t in col["t"]])
-        fr_end = cfg.bilateral.force_reference.ramp_start_s + cfg.bilateral.force_reference.ramp_s
+        fr = force_reference_array(cfg.bilateral.force_reference, col["t"])
+        fr_end = force_reference_settled_s(cfg.bilateral.force_reference)
         e_f = np.where(col["t"] >= fr_end + 1.0,
                        fr - cfg.environment.side * col["f_hat_s"], np.nan)
-        peak = max(peak, abs(cfg.bilateral.force_reference.f_ref_N))
+        peak = max(peak, float(np.max(np.abs(fr))))
     else:
         lag2 = np.clip(np.round(d2[:n] / ts).astype(int), 0, None)
         src2 = k - lag2

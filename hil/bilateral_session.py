@@ -60,11 +60,18 @@ class BilateralRunResult:
     failed_drive: str | None = None
 
 
-def _robot(cfg) -> RobotSide:
+def _robot(cfg, bias_model_error: float = 0.0) -> RobotSide:
+    """The axis's DOB/RFOB. ``bias_model_error`` (``slave_sensing.bias_model_error``) != 0:
+    the identified bias and ripple the RFOB subtracts are the plant's true ones times
+    (1 + error), instead of the drive file's ``robot.rfob``."""
     r = cfg.robot
+    bias, ripple, period = r.rfob.bias_force_N, r.rfob.bias_ripple_N, r.rfob.bias_ripple_period_m
+    if bias_model_error != 0.0:
+        p = cfg.plant
+        bias, ripple, period = (p.bias_force_N * (1.0 + bias_model_error),
+                                p.bias_ripple_N * (1.0 + bias_model_error), p.bias_ripple_period_m)
     return RobotSide(cfg.sample_time_s, r.mass_kg, r.velocity_cutoff_rad_s, r.dob_cutoff_rad_s,
-                     r.dob, r.rfob.bias_force_N, r.rfob.bias_ripple_N, r.rfob.bias_ripple_period_m,
-                     r.rfob.viscous_Ns_per_m)
+                     r.dob, bias, ripple, period, r.rfob.viscous_Ns_per_m)
 
 
 def _estimator(loaded: bl.LoadedBilateral):
@@ -96,10 +103,11 @@ def build_loop(loaded: bl.LoadedBilateral, drives: tuple | None = None) -> tuple
     ts = cfg.sample_time_s
     dm, ds = drives if drives is not None else open_axes(loaded)
     axes = []
-    for axis_cfg, drive in ((loaded.master, dm), (loaded.slave, ds)):
+    for axis_cfg, drive, bias_error in ((loaded.master, dm, 0.0),
+                                        (loaded.slave, ds, cfg.slave_sensing.bias_model_error)):
         s = axis_cfg.safety
-        axes.append(bl.Axis(drive, _robot(axis_cfg), s.min_position_m, s.max_position_m,
-                            s.force_limit_N))
+        axes.append(bl.Axis(drive, _robot(axis_cfg, bias_error), s.min_position_m,
+                            s.max_position_m, s.force_limit_N))
     e = cfg.estimator
     shaper = DelayShaper(cfg.bilateral.smith_delay_s, e.max_rate_s_per_s, ts, e.min_lag_s,
                          min(e.max_lag_s, cfg.bilateral.history_s), age_window=0)

@@ -430,6 +430,8 @@ def _coerce(hint: Any, meta: dict, value: Any, key: str, origin: Origin | None) 
         if value not in choices:
             near = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
             hint_txt = f"; did you mean {near[0]!r}?" if near else ""
+            if isinstance(value, bool):
+                hint_txt += " (YAML reads yes/no/on/off unquoted as true/false)"
             raise ConfigError(f"must be one of {', '.join(map(str, choices))}, got {value!r}{hint_txt}",
                               key, origin)
         return value

@@ -141,3 +141,8 @@ def test_trace_replay_on_a_trace_starting_near_a_tenth_of_a_second(tmp_path):
     _, on = run(link, "duration_s=6", name="trace-replay")
     assert on.outcome == "completed", on.stop_reason
     assert on.summary["metrics"]["tracking_rms_shifted_m"] < 1e-3
+
+
+def test_an_unquoted_off_is_explained():
+    with pytest.raises(ConfigError, match=r"got False \(YAML reads yes/no/on/off unquoted"):
+        load_config(resolve("thesis6-self-correcting-constant"), ["controller.safe_start=off"])

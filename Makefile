@@ -51,7 +51,7 @@ lint: $(INSTALLED)
 
 # mypy over the packages, then the .pyi stubs of the compiled modules against the built
 # modules (tools/stubtest-allowlist.txt: what Cython adds that no stub should declare).
-STUBTEST_MODULES := hil._cycle hil._csvfmt hil._bilateral estimator_cy._control \
+STUBTEST_MODULES := hil._cycle hil._csvfmt hil.bilateral._cycles estimator_cy._control \
 	estimator_cy._delay_estimator virtual_servo._plant
 typecheck: build
 	$(BIN)/python -m mypy

@@ -1,4 +1,5 @@
-"""Build the Cython kernels. Every ``*.pyx`` under the import packages is compiled.
+"""Build the Cython kernels. Every ``*.pyx`` under the import packages (their subpackages
+included) is compiled.
 
 Portable flags only (``-O3``, no CPU-specific instruction sets), so the built extensions run
 on any x86-64 or ARM CPU of their platform.
@@ -15,7 +16,7 @@ compile_args = ["-O3"]
 
 extensions = []
 for pkg in PACKAGES:
-    for pyx in sorted(glob.glob(os.path.join(pkg, "*.pyx"))):
+    for pyx in sorted(glob.glob(os.path.join(pkg, "**", "*.pyx"), recursive=True)):
         name = pyx[:-4].replace(os.sep, ".")
         extensions.append(
             Extension(

@@ -8,7 +8,7 @@ axes through the :class:`drivers.protocol.drive.Drive` API only (``sample``/``co
 the drives may be of any backend; the wiring lives in :mod:`hil.bilateral_session`.
 
 Signs: ``f̂ = -RobotSide.f_ext_est`` is the force an axis exerts on what touches it, + along
-+x. Units are SI throughout. The cycles run compiled (:mod:`hil._bilateral`, a few us per
++x. Units are SI throughout. The cycles run compiled (:mod:`hil.bilateral._cycles`, a few us per
 cycle); the operator, the RLS and the history classes here are its state and its reference.
 """
 from __future__ import annotations
@@ -25,8 +25,8 @@ from typing import Any, Literal, Optional
 import numpy as np
 
 from estimator_cy import RobotSide
-from hil._bilateral import run_cycles
 from hil._cycle import DelayLine
+from hil.bilateral._cycles import run_cycles
 from hil.config import (
     ConfigError,
     ContactConfig,
@@ -505,7 +505,7 @@ class BilateralLoop:
 
     def run(self, should_stop: Callable[[], bool] = lambda: False) -> BilateralResult:
         """Step both axes, the link and the controllers to the end or a stop (the cycles in
-        the compiled :func:`hil._bilateral.run_cycles`); the rows recorded so far stay in
+        the compiled :func:`hil.bilateral._cycles.run_cycles`); the rows recorded so far stay in
         ``rec`` (and ``rows``) when a drive raises."""
         outcome, reason, k = run_cycles(self, should_stop)
         return BilateralResult(outcome, reason, k, self.rec[:k])

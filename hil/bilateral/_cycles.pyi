@@ -1,4 +1,4 @@
-"""Type stub for the compiled bilateral cycles (hil/_bilateral.pyx)."""
+"""Type stub for the compiled bilateral cycles (hil/bilateral/_cycles.pyx)."""
 from collections.abc import Callable
 from typing import Any
 

@@ -4,6 +4,7 @@ from typing import Any
 
 ARCH_CODES: dict[str, int]
 COMP_CODES: dict[str, int]
+DELAY_SOURCES: dict[str, int]
 
 def run_cycles(loop: Any, should_stop: Callable[[], bool]) -> tuple[str, str, int]:
     """Run a :class:`hil.bilateral.BilateralLoop` to its end or a stop: (outcome,

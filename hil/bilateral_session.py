@@ -71,7 +71,7 @@ def _estimator(loaded: bl.LoadedBilateral):
     """The delay estimator as the single-axis session builds it (consensus when configured)."""
     cfg = loaded.cfg
     c = cfg.bilateral
-    if c.compensation != "smith_adaptive" and not cfg.estimator.observe:
+    if not (c.compensation in ("smith_adaptive", "smith_tdpa") or cfg.estimator.observe):
         return None
     return make_delay_estimator(replace(loaded.master, estimator=cfg.estimator))
 

@@ -48,7 +48,16 @@ from hil.link import one_way_delays
 from hil.yamlsource import Origin, SourceMap
 
 ARCHITECTURES = ("four_channel", "position_force", "force")
-COMPENSATIONS = ("none", "cdob", "smith", "smith_adaptive")
+#: every compensation (docs/bilateral.md "Compensations"): the thesis's, the field's
+#: (wave variables, time-domain passivity, the time-varying CDOB, the echo-fed Smith) and the
+#: self-correcting Smith inside a passivity layer
+COMPENSATIONS = ("none", "cdob", "smith", "smith_adaptive", "cdob_tv", "smith_echo", "wave",
+                 "tdpa", "smith_tdpa")
+#: the compensations that are a passivity method or run inside one (four_channel and
+#: position_force only)
+PASSIVE_COMPENSATIONS = ("wave", "tdpa", "smith_tdpa")
+#: the compensations fed a delay estimate every cycle
+ADAPTIVE_COMPENSATIONS = ("smith_adaptive", "smith_echo", "smith_tdpa")
 #: the keys that make a scenario bilateral
 BILATERAL_KEYS = ("drives", "operator", "bilateral")
 
@@ -58,10 +67,20 @@ COLUMNS = ("t", "x_h", "f_h", "x_m", "v_m", "x_s", "v_s", "x_m_rx", "x_s_rx", "x
            "rtt_true", "rtt_est", "delay_used", "ke_hat", "penetration", "f_hat_m_rx")
 COL = {name: i for i, name in enumerate(COLUMNS)}
 
-# forward packet: x_m, v_m, f̂_m, u_s (force control), send time
-FWD_WIDTH = 5
-# backward packet: x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e
-BWD_WIDTH = 8
+# forward packet: x_m, v_m, f̂_m, u_s (force control), send time, wave u, energy (wave: sent
+# so far; TDPA: the master port's input energy), delay valid, RLS reset count
+FWD_WIDTH = 9
+# backward packet: x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e, wave w,
+# energy (as forward), the slave's send time
+BWD_WIDTH = 11
+#: columns of BilateralLoop.energy (wave: the channel's energies; TDPA: the ports'), [J], [N],
+#: [m/s]
+ENERGY_COLUMNS = {
+    "wave": ("e_u_sent", "e_u_out", "e_w_sent", "e_w_out", "f_port_m", "f_port_s", "xd_sd"),
+    "tdpa": ("e_in_m", "e_out_m", "e_in_s", "e_out_s", "e_peer_m", "e_peer_s", "f_port_m",
+             "f_port_s", "e_pc_m", "e_pc_s", "passive"),
+}
+ENERGY_WIDTH = 11
 
 
 # --------------------------------------------------------------------------------------------
@@ -113,7 +132,8 @@ class BilateralControllerConfig:
     """Architecture, compensation and gains (docs/bilateral.md)."""
 
     architecture: Literal["four_channel", "position_force", "force"] = "four_channel"
-    compensation: Literal["none", "cdob", "smith", "smith_adaptive"] = "none"
+    compensation: Literal["none", "cdob", "smith", "smith_adaptive", "cdob_tv", "smith_echo",
+                          "wave", "tdpa", "smith_tdpa"] = "none"
     delay_source: Literal["correlation", "echo", "fused"] = "correlation"
     fused_max_age_s: float = num(0.05, 0.0, unit="s",
                                  doc="fused: the echo while the last feedback is this fresh")
@@ -139,6 +159,25 @@ class BilateralControllerConfig:
     # identified environment (contact), or the free nominal mass (mass; docs/bilateral.md)
     slave_model: Literal["contact", "mass"] = "contact"
     force_reference: ForceReferenceConfig = field(default_factory=ForceReferenceConfig)
+    # the field's methods and the safe start (docs/bilateral.md, a section each)
+    cdob_tv_cutoff_rad_s: float = num(0.3, 0.0, lo_open=True, unit="rad/s",
+                                      doc="cdob_tv: corner of the double high-pass on the "
+                                          "CDOB's correction")
+    wave_impedance_Ns_per_m: float = num(0.0, 0.0, unit="N s/m",
+                                         doc="wave: b; 0 = the slave's PD damping Mn Kv "
+                                             "(impedance matching)")
+    wave_drift_correction_rad_s: float = num(1.0, 0.0, unit="rad/s",
+                                             doc="wave: the slave's desired position pulled "
+                                                 "toward the master's as received")
+    wave_rate_cutoff_rad_s: float = num(20.0, 0.0, lo_open=True, unit="rad/s",
+                                        doc="wave: low-pass on the delay rate from the stamps")
+    safe_start: bool = False
+    rls_reset_delay_change: float = num(0.2, 0.0, lo_open=True,
+                                        doc="safe start: a change of the delay in use by this "
+                                            "fraction since the last reset resets the RLS")
+    fallback_confidence: float = num(0.5, 0.0, 1.0,
+                                     doc="safe start: below this confidence of the delay "
+                                         "estimate the passive mode returns")
 
 
 @dataclass(frozen=True)
@@ -227,8 +266,13 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
             for role in ("master", "slave")]
     _check_pair(axes[0], axes[1], _origin_for(data, "drives.slave"))
     _check_can_bus(axes[0], axes[1], _origin_for(data, "drives.slave"))
-    if cfg.bilateral.compensation == "smith_adaptive" and cfg.bilateral.delay_source == \
-            "correlation" and cfg.estimator.window_s > cfg.duration_s:
+    comp = cfg.bilateral.compensation
+    if comp in PASSIVE_COMPENSATIONS and cfg.bilateral.architecture == "force":
+        raise ConfigError(f"{comp} is for the four_channel and position_force architectures, "
+                          f"not remote force control", "bilateral.compensation",
+                          _origin_for(data, "bilateral"))
+    if comp in ADAPTIVE_COMPENSATIONS and cfg.bilateral.delay_source == \
+            "correlation" and comp != "smith_echo" and cfg.estimator.window_s > cfg.duration_s:
         raise ConfigError("longer than the run", "estimator.window_s",
                           _origin_for(data, "estimator"))
     return LoadedBilateral(cfg, axes[0], axes[1], str(path))
@@ -495,11 +539,16 @@ class BilateralLoop:
         # slave_model contact: the slave model is the nominal slave (its DOB and RFOB, no bias)
         # against the environment model, simulated on the master (docs/bilateral.md)
         self.model_robot: Any = None
-        if c.slave_model == "contact" and c.compensation in ("smith", "smith_adaptive"):
+        if c.slave_model == "contact" and c.compensation in ("smith", "smith_adaptive",
+                                                             "smith_echo", "smith_tdpa"):
             r = loaded.slave.robot
             self.model_robot = RobotSide(ts, r.mass_kg, r.velocity_cutoff_rad_s,
                                          r.dob_cutoff_rad_s, r.dob)
         self.rec = np.full((self.n, len(COLUMNS)), np.nan)
+        #: per cycle, the passivity methods' energies (ENERGY_COLUMNS; one row otherwise)
+        passive = c.compensation in PASSIVE_COMPENSATIONS or (
+            c.safe_start and c.compensation == "smith_adaptive")
+        self.energy = np.full((self.n if passive else 1, ENERGY_WIDTH), np.nan)
         self.first_valid_s = math.nan
         self.rows = 0
 

@@ -23,3 +23,18 @@ cdef inline void cdob_step(Cdob* c, double a_model, double v_r, double ts) noexc
     d = c.z - c.mn * c.gc * v_r
     c.dv = c.dv + ts * d / c.mn
     c.dx = c.dx + ts * c.dv
+
+
+cdef struct HighPass2:
+    # (1 - P)^2 with P = LPF_g0: removes a signal's DC and ramp below g0
+    double a  # the low-pass coefficient at g0
+    double s1, s2  # the two low-pass states
+
+
+cdef inline double highpass2(HighPass2* h, double x) noexcept nogil:
+    """One sample of x through (1 - P)^2."""
+    cdef double hp
+    h.s1 += h.a * (x - h.s1)
+    hp = x - h.s1
+    h.s2 += h.a * (hp - h.s2)
+    return hp - h.s2

@@ -24,15 +24,17 @@ The drives, the link (``DelayLine.py_push``/``py_receive``) and the delay estima
 state of one :class:`_Core` (the cycle's values in one :c:type:`CycleVars`). Units are SI
 throughout ([m], [m/s], [N], [s]).
 """
-from libc.math cimport NAN, fabs, isfinite
+from libc.math cimport NAN, fabs, isfinite, sqrt
 
 import numpy as np
 
 from estimator_cy._control cimport DelayShaper, RobotSide
-from hil.bilateral._cdob cimport Cdob, cdob_step
+from hil.bilateral._cdob cimport Cdob, HighPass2, cdob_step, highpass2
 from hil.bilateral._environment cimport env_force
 from hil.bilateral._history cimport Ring, lerp, ring_push, ring_slots
 from hil.bilateral._rls cimport Rls, rls_params, rls_update
+from hil.bilateral._tdpa cimport TdpaPort, tdpa_control, tdpa_observe
+from hil.bilateral._wave cimport WaveRx, wave_receive, wave_slave_velocity
 
 # architectures and compensations (the config's names, mapped by hil.bilateral)
 cdef enum Architecture:
@@ -45,6 +47,11 @@ cdef enum Compensation:
     COMP_CDOB = 1
     COMP_SMITH = 2
     COMP_SMITH_ADAPTIVE = 3
+    COMP_CDOB_TV = 4
+    COMP_SMITH_ECHO = 5
+    COMP_WAVE = 6
+    COMP_TDPA = 7
+    COMP_SMITH_TDPA = 8
 
 cdef enum DelaySource:
     SRC_CORRELATION, SRC_ECHO, SRC_FUSED
@@ -52,15 +59,27 @@ cdef enum DelaySource:
 ARCH_CODES = {"four_channel": ARCH_FOUR_CHANNEL, "position_force": ARCH_POSITION_FORCE,
               "force": ARCH_FORCE}
 COMP_CODES = {"none": COMP_NONE, "cdob": COMP_CDOB, "smith": COMP_SMITH,
-              "smith_adaptive": COMP_SMITH_ADAPTIVE}
+              "smith_adaptive": COMP_SMITH_ADAPTIVE, "cdob_tv": COMP_CDOB_TV,
+              "smith_echo": COMP_SMITH_ECHO, "wave": COMP_WAVE, "tdpa": COMP_TDPA,
+              "smith_tdpa": COMP_SMITH_TDPA}
 DELAY_SOURCES = {"correlation": SRC_CORRELATION, "echo": SRC_ECHO, "fused": SRC_FUSED}
 
-# the packets: forward x_m, v_m, f̂_m, u_s (force control), send time
+# the packets (hil.bilateral.FWD_WIDTH, BWD_WIDTH): forward x_m, v_m, f̂_m, u_s (force
+# control), send time, wave u, energy (wave: u-energy sent so far; TDPA: the master port's
+# input energy), delay valid (0/1), RLS reset count
 cdef enum:
-    F_X, F_V, F_F, F_U, F_T, FWD_N
-# backward x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e
+    F_X, F_V, F_F, F_U, F_T, F_WAVE, F_ENERGY, F_VALID, F_RESET, FWD_N
+# backward x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e, wave w, energy (as
+# forward), the slave's send time
 cdef enum:
-    B_X, B_V, B_F, B_ECHO, B_T, B_KE, B_BE, B_XE, BWD_N
+    B_X, B_V, B_F, B_ECHO, B_T, B_KE, B_BE, B_XE, B_WAVE, B_ENERGY, B_STAMP, BWD_N
+
+# columns of loop.energy (hil.bilateral.ENERGY_COLUMNS)
+cdef enum:
+    EW_U_SENT, EW_U_OUT, EW_W_SENT, EW_W_OUT, EW_F_M, EW_F_S, EW_XD_SD
+cdef enum:
+    ET_IN_M, ET_OUT_M, ET_IN_S, ET_OUT_S, ET_PEER_M, ET_PEER_S, ET_F_M, ET_F_S, ET_PC_M,
+    ET_PC_S, ET_PASSIVE, ENERGY_N
 
 # columns of a recorded row (hil.bilateral.COLUMNS)
 cdef enum:
@@ -98,6 +117,15 @@ cdef class _Core:
     cdef double ts, mn, kp, kv, kf, mdamp, kd, mcorr, thr, side, xe_true, x_m0, max_jump
     cdef double fused_age, m_lim, s_lim
     cdef bint adaptive, smith, env_enabled
+    # the passivity methods and the safe start
+    cdef bint wave, tdpa, safe, pc_on, passive, rls_gate
+    cdef double fallback_conf, reset_rel, delay_ref, reset_count, reset_seen
+    cdef WaveRx wrx_s, wrx_m
+    cdef double wb, wsb, wks, wbs, x_sd, xd_sd, e_u_sent, e_w_sent, w_drift, f_port_m
+    cdef TdpaPort pm, ps
+    cdef double[:, ::1] energy
+    cdef bint record_energy
+    cdef HighPass2 hp_x, hp_v
     # the force reference
     cdef double fr_f, fr_t0, fr_ramp
     # the operator: (t, x) points from (0, x_m0), a cursor instead of a bisection (t rises)
@@ -135,8 +163,44 @@ cdef class _Core:
         self.comp = COMP_CODES[c.compensation]
         self.delay_source = DELAY_SOURCES[c.delay_source]
         self.kp, self.kv, self.kf = c.kp, c.kv, c.kf
-        self.adaptive = self.comp == COMP_SMITH_ADAPTIVE
-        self.smith = self.comp == COMP_SMITH or self.comp == COMP_SMITH_ADAPTIVE
+        self.adaptive = self.comp in (COMP_SMITH_ADAPTIVE, COMP_SMITH_ECHO, COMP_SMITH_TDPA)
+        self.smith = self.comp == COMP_SMITH or self.adaptive
+        if self.comp == COMP_SMITH_ECHO:
+            self.delay_source = SRC_ECHO
+        # the passivity methods; the safe start (the self-correcting Smith passive until its
+        # first valid delay, the RLS gated, reset after a wrong-delay transient, the fallback)
+        self.wave = self.comp == COMP_WAVE
+        self.tdpa = self.comp in (COMP_TDPA, COMP_SMITH_TDPA) or (
+            self.comp == COMP_SMITH_ADAPTIVE and c.safe_start)
+        self.safe = self.comp == COMP_SMITH_TDPA or (
+            self.adaptive and c.safe_start)
+        self.rls_gate = self.safe
+        self.passive = self.safe  # until the first valid delay
+        self.pc_on = self.comp in (COMP_TDPA, COMP_SMITH_TDPA) or self.passive
+        self.fallback_conf = c.fallback_confidence
+        self.reset_rel = c.rls_reset_delay_change
+        self.delay_ref = c.smith_delay_s
+        self.reset_count = self.reset_seen = 0.0
+        self.wb = c.wave_impedance_Ns_per_m if c.wave_impedance_Ns_per_m > 0 else \
+            loop.mn * c.kv
+        self.wsb = sqrt(2.0 * self.wb)
+        self.wks, self.wbs = loop.mn * c.kp, loop.mn * c.kv
+        self.w_drift = c.wave_drift_correction_rad_s
+        a = c.wave_rate_cutoff_rad_s * loop.ts / (1.0 + c.wave_rate_cutoff_rad_s * loop.ts)
+        self.wrx_s = WaveRx(stamp=NAN, rate=1.0, rate_a=a, e_out=0.0)
+        self.wrx_m = WaveRx(stamp=NAN, rate=1.0, rate_a=a, e_out=0.0)
+        self.x_sd, self.xd_sd, self.e_u_sent, self.e_w_sent = loop.x_s0, 0.0, 0.0, 0.0
+        self.f_port_m = 0.0
+        self.pm = TdpaPort(e_in=0.0, e_out=0.0, e_peer=0.0, alpha=0.0, e_pc=0.0)
+        self.ps = TdpaPort(e_in=0.0, e_out=0.0, e_peer=0.0, alpha=0.0, e_pc=0.0)
+        a = c.cdob_tv_cutoff_rad_s * loop.ts / (1.0 + c.cdob_tv_cutoff_rad_s * loop.ts)
+        self.hp_x = HighPass2(a=a, s1=0.0, s2=0.0)
+        self.hp_v = HighPass2(a=a, s1=0.0, s2=0.0)
+        self.energy = loop.energy
+        self.record_energy = self.energy.shape[0] >= loop.n and loop.n > 0
+        if self.record_energy and self.energy.shape[1] < ENERGY_N:
+            raise ValueError(f"loop.energy has {self.energy.shape[1]} columns: the loop "
+                             f"writes {ENERGY_N}")
         self.fused_age = c.fused_max_age_s
         self.t_rx = NAN
         self.thr = c.contact_threshold_N
@@ -191,6 +255,7 @@ cdef class _Core:
             self.rxs[i] = 0.0
         self.rxm[F_X], self.rxm[F_T] = self.x_m0, NAN
         self.rxs[B_X], self.rxs[B_T] = loop.x_s0, NAN
+        self.rxs[B_STAMP] = self.rxs[B_ENERGY] = NAN
         self.fwd_pkt = np.zeros(FWD_N)
         self.bwd_pkt = np.zeros(BWD_N)
         self.rec = loop.rec
@@ -221,18 +286,59 @@ cdef class _Core:
         cv.fh_m = -self.rm.f_ext_est
         cv.fh_s = -self.rs.f_ext_est
 
+    cdef void _rls_reset(self) noexcept nogil:
+        """The environment RLS back to its start (theta 0, P 1e9 I, no samples)."""
+        cdef Py_ssize_t i, j
+        self.rls.th0 = self.rls.th1 = self.rls.th2 = 0.0
+        for i in range(3):
+            for j in range(3):
+                self.rls.P[i][j] = 1e9 if i == j else 0.0
+        self.rls.n = 0
+
     cdef void _slave_rx(self, const double* pkt) noexcept nogil:
         cdef Py_ssize_t i
         for i in range(FWD_N):
             self.rxm[i] = pkt[i]
 
+    cdef double _wave_slave(self, CycleVars* cv) noexcept nogil:
+        """Wave variables, the slave's end: the wave u as received (rescaled, bounded), the
+        slave's PD port F_s [N] (returned) on the desired position x_sd it integrates, the
+        wave w sent back; x_sd pulled toward the master's position as received (the drift
+        correction)."""
+        cdef const double* rx = self.rxm
+        cdef double u = wave_receive(&self.wrx_s, rx[F_WAVE], rx[F_T], rx[F_ENERGY], self.ts)
+        cdef double f_s, w
+        self.xd_sd = wave_slave_velocity(u, self.wb, self.wks, self.wbs, self.x_sd, cv.x_s,
+                                         cv.v_s)
+        f_s = self.wks * (self.x_sd - cv.x_s) + self.wbs * (self.xd_sd - cv.v_s)
+        w = (f_s - self.wb * self.xd_sd) / self.wsb
+        self.e_w_sent += 0.5 * w * w * self.ts
+        self.bwd_pkt[B_WAVE] = w
+        self.x_sd += self.ts * self.xd_sd
+        if isfinite(rx[F_T]):
+            self.x_sd += self.ts * self.w_drift * (rx[F_X] - self.x_sd)
+        if self.record_energy:
+            self.energy[cv.k, EW_U_OUT] = self.wrx_s.e_out
+            self.energy[cv.k, EW_W_SENT] = self.e_w_sent
+            self.energy[cv.k, EW_F_S] = f_s
+            self.energy[cv.k, EW_XD_SD] = self.xd_sd
+        return f_s
+
     cdef void _slave(self, CycleVars* cv) noexcept nogil:
         """The slave's law on the master's values as received (T1 ago) and its own fresh
-        ones; the environment RLS in contact; the backward packet."""
+        ones (or the wave's port; the passivity controller on it); the environment RLS in
+        contact (gated by the safe start); the backward packet."""
         cdef const double* rx = self.rxm
-        cdef double echo, ke, be, xe
+        cdef double echo, ke, be, xe, f
         cdef double* pkt = &self.bwd_pkt[0]
-        if self.arch == ARCH_FOUR_CHANNEL:
+        if rx[F_RESET] != self.reset_seen:
+            # the master saw a wrong-delay transient: the environment model starts again
+            self.reset_seen = rx[F_RESET]
+            self._rls_reset()
+        if self.wave:
+            cv.u_s = self._wave_slave(cv)
+            echo = rx[F_V]
+        elif self.arch == ARCH_FOUR_CHANNEL:
             cv.u_s = self.mn * (0.5 * (self.kp * (rx[F_X] - cv.x_s)
                                        + self.kv * (rx[F_V] - cv.v_s))
                                 - 0.5 * self.kf * (rx[F_F] + cv.fh_s) / self.mn)
@@ -243,7 +349,16 @@ cdef class _Core:
         else:
             cv.u_s = rx[F_U]
             echo = rx[F_U]
-        if self.side * cv.fh_s > self.thr:
+        if self.tdpa:
+            # the port force u_s + f̂_s (the motor's, without the bias cancellation)
+            self.ps.e_peer = rx[F_ENERGY] if isfinite(rx[F_ENERGY]) else 0.0
+            if self.pc_on:
+                f = cv.u_s + cv.fh_s
+                cv.u_s = tdpa_control(&self.ps, f, cv.v_s, self.ts) - cv.fh_s
+            pkt[B_ENERGY] = self.ps.e_in
+        elif self.wave:
+            pkt[B_ENERGY] = self.e_w_sent
+        if self.side * cv.fh_s > self.thr and not (self.rls_gate and rx[F_VALID] < 0.5):
             rls_update(&self.rls, cv.x_s, cv.v_s, self.side * cv.fh_s)
         rls_params(&self.rls, &ke, &be, &xe)
         pkt[B_X] = cv.x_s
@@ -254,6 +369,7 @@ cdef class _Core:
         pkt[B_KE] = ke
         pkt[B_BE] = be
         pkt[B_XE] = xe
+        pkt[B_STAMP] = cv.t
 
     cdef void _master_rx(self, const double* pkt, double t) noexcept nogil:
         cdef Py_ssize_t i
@@ -304,7 +420,34 @@ cdef class _Core:
             first = True
         cv.accept = accept
         self.delay = self.shaper.update(src if accept else NAN, accept, 0.0)
+        if self.safe:
+            self._mode()
         return first
+
+    cdef void _mode(self) noexcept nogil:
+        """The safe start: passive (no prediction, the passivity controller on) until the
+        first valid delay and while the estimate's confidence is below the fallback's
+        threshold; the RLS reset (a count sent forward) whenever the delay in use has moved
+        by ``reset_rel`` of itself since the last reset (a wrong-delay transient)."""
+        cdef bint passive = not self.have_first or \
+            self.shaper.confidence < self.fallback_conf
+        if passive and not self.pc_on:
+            # the controller takes over from here: its observers start from a zero balance
+            self._pc_rebase()
+        self.passive = passive
+        self.pc_on = passive or self.comp == COMP_SMITH_TDPA
+        if self.have_first and fabs(self.delay - self.delay_ref) > \
+                self.reset_rel * self.delay_ref:
+            self.reset_count += 1.0
+            self.delay_ref = self.delay
+
+    cdef void _pc_rebase(self) noexcept nogil:
+        """Both observers' balances raised to zero where negative (the passivity controller
+        switched on after a mode without it)."""
+        if self.pm.e_out > self.pm.e_peer:
+            self.pm.e_out = self.pm.e_peer
+        if self.ps.e_out > self.ps.e_peer:
+            self.ps.e_out = self.ps.e_peer
 
     cdef double _env(self, double x, double v) noexcept nogil:
         """The environment model as received (Ke, Be, x_e of the backward packet) at x, v."""
@@ -326,13 +469,20 @@ cdef class _Core:
 
     cdef void _compensate(self, CycleVars* cv) noexcept nogil:
         """The compensation's x̃_s, ṽ_s, f̃_s from the slave as received."""
-        if self.comp == COMP_CDOB:
+        if self.comp == COMP_CDOB or self.comp == COMP_CDOB_TV:
             cdob_step(&self.cdob, self.a_model, cv.v_r, self.ts)
         if self.has_mrob:
             self.mrob.measure(self.x_mod)  # the actuation below sets f_prev
             ring_push(&self.hist, self.x_mod, self.mrob.v, -self.mrob.f_ext_est)
-        if self.smith:
+        if self.passive:
+            cv.xp, cv.vp, cv.fpred = cv.x_r, cv.v_r, cv.f_r
+        elif self.smith:
             self._smith(cv)
+        elif self.comp == COMP_CDOB_TV:
+            # the CDOB's corrections high-passed twice: the slave as received at DC
+            cv.xp = cv.x_r + highpass2(&self.hp_x, self.cdob.dx)
+            cv.vp = cv.v_r + highpass2(&self.hp_v, self.cdob.dv)
+            cv.fpred = cv.f_r + self._env(cv.xp, cv.vp) - self._env(cv.x_r, cv.v_r)
         elif self.comp == COMP_CDOB:
             cv.xp = cv.x_r + self.cdob.dx
             cv.vp = cv.v_r + self.cdob.dv
@@ -370,7 +520,22 @@ cdef class _Core:
         cdef double mn = self.mn, kp = self.kp, kv = self.kv, kf = self.kf
         cdef double x_m = cv.x_m, v_m = cv.v_m
         cdef double* pkt = &self.fwd_pkt[0]
-        if self.arch == ARCH_FOUR_CHANNEL:
+        cdef double w, f
+        if self.wave:
+            # wave variables, the master's end: F_m = b v_m + sqrt(2b) w (the channel's
+            # force on the operator's side is -F_m), u = sqrt(2b) v_m + w sent
+            w = wave_receive(&self.wrx_m, self.rxs[B_WAVE], self.rxs[B_STAMP],
+                             self.rxs[B_ENERGY], self.ts)
+            self.f_port_m = self.wb * v_m + self.wsb * w
+            pkt[F_WAVE] = self.wsb * v_m + w
+            self.e_u_sent += 0.5 * pkt[F_WAVE] * pkt[F_WAVE] * self.ts
+            pkt[F_ENERGY] = self.e_u_sent
+            cv.a_m = -self.f_port_m / mn
+            if self.record_energy:
+                self.energy[cv.k, EW_U_SENT] = self.e_u_sent
+                self.energy[cv.k, EW_W_OUT] = self.wrx_m.e_out
+                self.energy[cv.k, EW_F_M] = self.f_port_m
+        elif self.arch == ARCH_FOUR_CHANNEL:
             cv.a_m = -0.5 * (kp * (x_m - cv.xp) + kv * (v_m - cv.vp)) \
                 - 0.5 * kf * (cv.fh_m + cv.fpred) / mn
             if self.has_mrob:
@@ -395,6 +560,17 @@ cdef class _Core:
             self.u_s_cmd = mn * self.a_model
         self._advance_model(cv)
         cv.u_m = mn * cv.a_m
+        if self.wave:
+            cv.u_m = -self.f_port_m
+        if self.tdpa:
+            # the port force u_m + f̂_m
+            self.pm.e_peer = self.rxs[B_ENERGY] if isfinite(self.rxs[B_ENERGY]) else 0.0
+            if self.pc_on:
+                f = cv.u_m + cv.fh_m
+                cv.u_m = tdpa_control(&self.pm, f, v_m, self.ts) - cv.fh_m
+            pkt[F_ENERGY] = self.pm.e_in
+        pkt[F_VALID] = 1.0 if (self.have_first or not self.safe) else 0.0
+        pkt[F_RESET] = self.reset_count
         pkt[F_X] = x_m
         pkt[F_V] = v_m
         pkt[F_F] = cv.fh_m
@@ -424,11 +600,43 @@ cdef class _Core:
 
     cdef void _actuate(self, CycleVars* cv) noexcept nogil:
         """The operator's hand; each axis's force u + f_dis (non-finite to 0, clamped)."""
+        cdef double f_pm, f_ps
         self._operator(cv)
-        cv.f_m = _clamped(cv.u_m + (self.rm.f_dis if self.rm.dob_enabled else 0.0), self.m_lim)
+        if self.wave:
+            # no DOB inside the wave port: the port force and the identified bias cancelled
+            # (-model = f_dis + f_ext_est), the hand and the wall act on the axes themselves
+            cv.f_m = _clamped(cv.u_m + (self.rm.f_dis + self.rm.f_ext_est), self.m_lim)
+            cv.f_s = _clamped(cv.u_s + (self.rs.f_dis + self.rs.f_ext_est), self.s_lim)
+        else:
+            cv.f_m = _clamped(cv.u_m + (self.rm.f_dis if self.rm.dob_enabled else 0.0),
+                              self.m_lim)
+            cv.f_s = _clamped(cv.u_s + (self.rs.f_dis if self.rs.dob_enabled else 0.0),
+                              self.s_lim)
         self.rm.f_prev = cv.f_m
-        cv.f_s = _clamped(cv.u_s + (self.rs.f_dis if self.rs.dob_enabled else 0.0), self.s_lim)
         self.rs.f_prev = cv.f_s
+        if self.tdpa:
+            # the observers on the forces applied (after the clamp): the motor's force less
+            # the DOB's, plus the reaction force it feeds through
+            f_pm = cv.f_m - (self.rm.f_dis if self.rm.dob_enabled else 0.0) + cv.fh_m
+            f_ps = cv.f_s - (self.rs.f_dis if self.rs.dob_enabled else 0.0) + cv.fh_s
+            tdpa_observe(&self.pm, f_pm, cv.v_m, self.ts)
+            tdpa_observe(&self.ps, f_ps, cv.v_s, self.ts)
+            if self.record_energy:
+                self._record_tdpa(cv.k, f_pm, f_ps)
+
+    cdef void _record_tdpa(self, Py_ssize_t k, double f_pm, double f_ps) noexcept nogil:
+        cdef double* e = &self.energy[k, 0]
+        e[ET_IN_M] = self.pm.e_in
+        e[ET_OUT_M] = self.pm.e_out
+        e[ET_IN_S] = self.ps.e_in
+        e[ET_OUT_S] = self.ps.e_out
+        e[ET_PEER_M] = self.pm.e_peer
+        e[ET_PEER_S] = self.ps.e_peer
+        e[ET_F_M] = f_pm
+        e[ET_F_S] = f_ps
+        e[ET_PC_M] = self.pm.e_pc
+        e[ET_PC_S] = self.ps.e_pc
+        e[ET_PASSIVE] = 1.0 if self.passive else 0.0
 
     cdef void _record(self, CycleVars* cv, double f_env) noexcept nogil:
         """One row of the record buffer."""
@@ -479,6 +687,9 @@ def run_cycles(loop, should_stop):
     bwd_push, bwd_receive = bwd.py_push, bwd.py_receive
     cdef double[::1] fwd_out = fwd.out
     cdef double[::1] bwd_out = bwd.out
+    if fwd.width != FWD_N or bwd.width != BWD_N:
+        raise ValueError(f"the delay lines carry {fwd.width} and {bwd.width} values: the loop "
+                         f"sends {FWD_N} and {BWD_N}")
     fwd_pkt, bwd_pkt = core.fwd_pkt.base, core.bwd_pkt.base
     cdef double[::1] d1 = np.ascontiguousarray(loop.d1, dtype=float)
     cdef double[::1] d2 = np.ascontiguousarray(loop.d2, dtype=float)

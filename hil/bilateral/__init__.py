@@ -68,8 +68,8 @@ COLUMNS = ("t", "x_h", "f_h", "x_m", "v_m", "x_s", "v_s", "x_m_rx", "x_s_rx", "x
 COL = {name: i for i, name in enumerate(COLUMNS)}
 
 # forward packet: x_m, v_m, f̂_m, u_s (force control), send time, wave u, energy (wave: sent
-# so far; TDPA: the master port's input energy), delay valid, RLS reset count
-FWD_WIDTH = 9
+# so far; TDPA: the master port's input energy), delay valid, RLS reset count, passive
+FWD_WIDTH = 10
 # backward packet: x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e, wave w,
 # energy (as forward), the slave's send time
 BWD_WIDTH = 11
@@ -173,10 +173,11 @@ class BilateralControllerConfig:
                                         doc="wave: low-pass on the delay rate from the stamps")
     safe_start: bool = False
     rls_reset_delay_change: float = num(0.2, 0.0, lo_open=True,
-                                        doc="safe start: a change of the delay in use by this "
-                                            "fraction since the last reset resets the RLS")
+                                        doc="safe start: the delay in use this fraction away "
+                                            "from the estimate is a wrong-delay transient "
+                                            "(RLS gated, reset when it ends)")
     fallback_confidence: float = num(0.5, 0.0, 1.0,
-                                     doc="safe start: below this confidence of the delay "
+                                     doc="safe start: below this evidence for the delay "
                                          "estimate the passive mode returns")
 
 

@@ -9,3 +9,6 @@ DELAY_SOURCES: dict[str, int]
 def run_cycles(loop: Any, should_stop: Callable[[], bool]) -> tuple[str, str, int]:
     """Run a :class:`hil.bilateral.BilateralLoop` to its end or a stop: (outcome,
     stop_reason, rows), the rows written into ``loop.rec``."""
+
+def highpass2_response(x: Any, a: float) -> Any:
+    """The cdob_tv kernel's (1 - P)^2 over ``x`` (tests)."""

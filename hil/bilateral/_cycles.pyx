@@ -66,9 +66,10 @@ DELAY_SOURCES = {"correlation": SRC_CORRELATION, "echo": SRC_ECHO, "fused": SRC_
 
 # the packets (hil.bilateral.FWD_WIDTH, BWD_WIDTH): forward x_m, v_m, f̂_m, u_s (force
 # control), send time, wave u, energy (wave: u-energy sent so far; TDPA: the master port's
-# input energy), delay valid (0/1), RLS reset count
+# input energy), delay valid (0/1: the RLS may learn), RLS reset count, passive (0/1: the
+# safe start's passivity controller on)
 cdef enum:
-    F_X, F_V, F_F, F_U, F_T, F_WAVE, F_ENERGY, F_VALID, F_RESET, FWD_N
+    F_X, F_V, F_F, F_U, F_T, F_WAVE, F_ENERGY, F_VALID, F_RESET, F_PASSIVE, FWD_N
 # backward x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e, wave w, energy (as
 # forward), the slave's send time
 cdef enum:
@@ -118,8 +119,8 @@ cdef class _Core:
     cdef double fused_age, m_lim, s_lim
     cdef bint adaptive, smith, env_enabled
     # the passivity methods and the safe start
-    cdef bint wave, tdpa, safe, pc_on, passive, rls_gate
-    cdef double fallback_conf, reset_rel, delay_ref, reset_count, reset_seen
+    cdef bint wave, tdpa, safe, pc_on, pc_s, passive, rls_gate, in_transient, delay_valid
+    cdef double fallback_conf, reset_rel, reset_count, reset_seen, evidence, evidence_a
     cdef WaveRx wrx_s, wrx_m
     cdef double wb, wsb, wks, wbs, x_sd, xd_sd, e_u_sent, e_w_sent, w_drift, f_port_m
     cdef TdpaPort pm, ps
@@ -179,7 +180,11 @@ cdef class _Core:
         self.pc_on = self.comp in (COMP_TDPA, COMP_SMITH_TDPA) or self.passive
         self.fallback_conf = c.fallback_confidence
         self.reset_rel = c.rls_reset_delay_change
-        self.delay_ref = c.smith_delay_s
+        self.in_transient = False
+        self.pc_s = self.pc_on
+        self.evidence = 1.0
+        self.evidence_a = loop.ts / 0.2  # the shaper's confidence time constant, 0.2 s
+        self.delay_valid = not self.safe
         self.reset_count = self.reset_seen = 0.0
         self.wb = c.wave_impedance_Ns_per_m if c.wave_impedance_Ns_per_m > 0 else \
             loop.mn * c.kv
@@ -352,7 +357,13 @@ cdef class _Core:
         if self.tdpa:
             # the port force u_s + f̂_s (the motor's, without the bias cancellation)
             self.ps.e_peer = rx[F_ENERGY] if isfinite(rx[F_ENERGY]) else 0.0
-            if self.pc_on:
+            if self.comp == COMP_SMITH_ADAPTIVE:
+                # the safe start's controller: on while the master says passive, its observer
+                # from a zero balance when it comes on
+                if rx[F_PASSIVE] > 0.5 and not self.pc_s and self.ps.e_out > self.ps.e_peer:
+                    self.ps.e_out = self.ps.e_peer
+                self.pc_s = rx[F_PASSIVE] > 0.5
+            if self.pc_s:
                 f = cv.u_s + cv.fh_s
                 cv.u_s = tdpa_control(&self.ps, f, cv.v_s, self.ts) - cv.fh_s
             pkt[B_ENERGY] = self.ps.e_in
@@ -418,6 +429,13 @@ cdef class _Core:
         if accept and not self.have_first:
             self.have_first = True
             first = True
+        if accept:
+            self.evidence += self.evidence_a * (1.0 - self.evidence)
+        elif isfinite(cv.raw):
+            # an estimate rejected by the jump gate (another delay has appeared): evidence
+            # against; no estimate (flat windows at rest, weak or ambiguous peaks in contact,
+            # the warm-up) says nothing
+            self.evidence += self.evidence_a * (0.0 - self.evidence)
         cv.accept = accept
         self.delay = self.shaper.update(src if accept else NAN, accept, 0.0)
         if self.safe:
@@ -426,28 +444,36 @@ cdef class _Core:
 
     cdef void _mode(self) noexcept nogil:
         """The safe start: passive (no prediction, the passivity controller on) until the
-        first valid delay and while the estimate's confidence is below the fallback's
-        threshold; the RLS reset (a count sent forward) whenever the delay in use has moved
-        by ``reset_rel`` of itself since the last reset (a wrong-delay transient)."""
-        cdef bint passive = not self.have_first or \
-            self.shaper.confidence < self.fallback_conf
+        first valid delay, during a wrong-delay transient (the delay in use more than
+        ``reset_rel`` of the estimate away from it: the shaper still slewing toward a new
+        estimate) and while the evidence for the estimate is below the fallback's threshold
+        (an exponential average, 0.2 s, of 1 for an accepted estimate and 0 for one the jump
+        gate rejected; cycles without an estimate leave it).
+        The slave learns the mode from the forward packet: its environment RLS learns only
+        once the delay is valid and outside transients (``F_VALID``) and starts again when a
+        transient ends (``F_RESET``, a count); its passivity controller is on while the
+        master is passive (``F_PASSIVE``)."""
+        cdef double target = self.shaper.target
+        cdef bint transient = self.have_first and \
+            fabs(self.delay - target) > self.reset_rel * fabs(target)
+        cdef bint passive = not self.have_first or transient or \
+            self.evidence < self.fallback_conf
         if passive and not self.pc_on:
             # the controller takes over from here: its observers start from a zero balance
             self._pc_rebase()
         self.passive = passive
         self.pc_on = passive or self.comp == COMP_SMITH_TDPA
-        if self.have_first and fabs(self.delay - self.delay_ref) > \
-                self.reset_rel * self.delay_ref:
+        if self.in_transient and not transient:
             self.reset_count += 1.0
-            self.delay_ref = self.delay
+        self.in_transient = transient
+        self.delay_valid = self.have_first and not transient
 
     cdef void _pc_rebase(self) noexcept nogil:
-        """Both observers' balances raised to zero where negative (the passivity controller
-        switched on after a mode without it)."""
+        """The master observer's balance raised to zero where negative (the passivity
+        controller switched on after a mode without it; the slave's does the same when it
+        learns of it)."""
         if self.pm.e_out > self.pm.e_peer:
             self.pm.e_out = self.pm.e_peer
-        if self.ps.e_out > self.ps.e_peer:
-            self.ps.e_out = self.ps.e_peer
 
     cdef double _env(self, double x, double v) noexcept nogil:
         """The environment model as received (Ke, Be, x_e of the backward packet) at x, v."""
@@ -569,8 +595,9 @@ cdef class _Core:
                 f = cv.u_m + cv.fh_m
                 cv.u_m = tdpa_control(&self.pm, f, v_m, self.ts) - cv.fh_m
             pkt[F_ENERGY] = self.pm.e_in
-        pkt[F_VALID] = 1.0 if (self.have_first or not self.safe) else 0.0
+        pkt[F_VALID] = 1.0 if self.delay_valid else 0.0
         pkt[F_RESET] = self.reset_count
+        pkt[F_PASSIVE] = 1.0 if self.passive else 0.0
         pkt[F_X] = x_m
         pkt[F_V] = v_m
         pkt[F_F] = cv.fh_m
@@ -746,3 +773,16 @@ def run_cycles(loop, should_stop):
     finally:
         core.write_back(loop)
     return outcome, reason, cv.k
+
+
+def highpass2_response(x, double a):
+    """The cdob_tv kernel's (1 - P)^2 (``_cdob.pxd`` ``highpass2``, low-pass coefficient
+    ``a``) over the samples ``x``, for tests: the output array."""
+    cdef HighPass2 h = HighPass2(a=a, s1=0.0, s2=0.0)
+    cdef double[::1] xv = np.ascontiguousarray(x, dtype=float)
+    out = np.empty(xv.shape[0])
+    cdef double[::1] ov = out
+    cdef Py_ssize_t i
+    for i in range(xv.shape[0]):
+        ov[i] = highpass2(&h, xv[i])
+    return out

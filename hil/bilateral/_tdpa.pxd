@@ -23,8 +23,8 @@ cdef inline double tdpa_control(TdpaPort* p, double f, double v, double ts) noex
     force)."""
     cdef double budget = p.e_peer - p.e_out, out = f * v * ts, g
     p.alpha = 0.0
-    if out <= budget or v == 0.0:
-        return f
+    if out <= 0.0 or out <= budget:
+        return f  # input, or output within the budget
     if budget < 0.0:
         budget = 0.0
     g = budget / (ts * v)

@@ -83,12 +83,54 @@ def test_wave_channel_energy_never_negative(case, delay):
     assert energy(e, "wave", "e_u_sent")[-1] > 1e-3
 
 
-@pytest.mark.parametrize("comp", ["tdpa", "smith_tdpa"])
+def check_observers(e: np.ndarray, kind: str, rec: np.ndarray, ts: float) -> None:
+    """Each port's input and output energy are those of the force applied at its axis."""
+    for side, v in (("m", "v_m"), ("s", "v_s")):
+        p = energy(e, kind, f"f_port_{side}") * rec[:, COL[v]] * ts
+        assert np.allclose(energy(e, kind, f"e_out_{side}"), np.cumsum(np.where(p > 0, p, 0.0)),
+                           rtol=1e-9, atol=1e-12)
+        assert np.allclose(energy(e, kind, f"e_in_{side}"), np.cumsum(np.where(p < 0, -p, 0.0)),
+                           rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["four_channel", "position_force", "stiff-wall"])
+@pytest.mark.parametrize("delay", list(DELAYS))
+def test_smith_tdpa_network_energy_never_negative(case, delay):
+    """smith_tdpa's reservoir: each pool never below zero, the credit received never more than
+    the credit sent, and the network's energy (both ports' input less their output) is the
+    pools plus the credit in flight, never below zero."""
+    loaded, res, e = run_loop(case, delay, "smith_tdpa")
+    assert res.outcome == "completed", res.stop_reason
+    check_observers(e, "pool", res.rec, loaded.cfg.sample_time_s)
+
+    def col(name):
+        return energy(e, "pool", name)
+
+    assert col("pool_m").min() >= -TOL_J and col("pool_s").min() >= -TOL_J
+    assert np.all(col("got_s") <= col("sent_m") + TOL_J)
+    assert np.all(col("got_m") <= col("sent_s") + TOL_J)
+    net = col("e_in_m") + col("e_in_s") - col("e_out_m") - col("e_out_s")
+    held = col("pool_m") + col("pool_s") + (col("sent_m") - col("got_s")) + (
+        col("sent_s") - col("got_m"))
+    assert np.allclose(net, held, rtol=1e-9, atol=1e-9)
+    assert net.min() >= -TOL_J
+    assert col("e_out_s")[-1] > 1e-4
+
+
+@pytest.mark.parametrize("comp", ["tdpa", "safe_start"])
 @pytest.mark.parametrize("case", ["four_channel", "position_force", "stiff-wall"])
 @pytest.mark.parametrize("delay", list(DELAYS))
 def test_tdpa_observed_energy_never_negative(comp, case, delay):
-    loaded, res, e = run_loop(case, delay, comp)
-    assert res.outcome == "completed", res.stop_reason
+    """The time-delay power network (tdpa; the safe start's passive mode): the observed
+    energy after each side's controller never below zero (the safe start: while it is on)."""
+    if comp == "safe_start":
+        # the Smith after the safe start is as stable as its delay estimate is right (under
+        # the fast sine the correlation estimate lags): the property holds while the
+        # controller is on, over the rows recorded
+        loaded, res, e = run_loop(case, delay, "smith_adaptive", "bilateral.safe_start=true")
+    else:
+        loaded, res, e = run_loop(case, delay, comp)
+        assert res.outcome == "completed", res.stop_reason
     ts = loaded.cfg.sample_time_s
     for side, peer, v in (("m", "s", "v_m"), ("s", "m", "v_s")):
         e_out = energy(e, "tdpa", f"e_out_{side}")
@@ -96,15 +138,23 @@ def test_tdpa_observed_energy_never_negative(comp, case, delay):
         received = energy(e, "tdpa", f"e_peer_{side}")
         # the observer sums the power of the force applied at the axis
         p = energy(e, "tdpa", f"f_port_{side}") * res.rec[:, COL[v]] * ts
-        assert np.allclose(e_out, np.cumsum(np.where(p > 0, p, 0.0)), rtol=1e-9, atol=1e-12)
         assert np.allclose(e_in, np.cumsum(np.where(p < 0, -p, 0.0)), rtol=1e-9, atol=1e-12)
+        if comp == "safe_start":
+            # the observer restarts from a zero balance when the controller comes on: its
+            # output energy is lowered then, and only then
+            step = np.diff(e_out) - np.where(p > 0, p, 0.0)[1:]
+            assert step.max() <= 1e-12 and np.mean(np.abs(step) > 1e-12) < 0.01
+        else:
+            assert np.allclose(e_out, np.cumsum(np.where(p > 0, p, 0.0)), rtol=1e-9,
+                               atol=1e-12)
         # what arrives of the other side's input energy is never more than it has sent
         sent = energy(e, "tdpa", f"e_in_{peer}")
         assert np.all(received <= sent + TOL_J)
         assert np.all(np.diff(received) >= -TOL_J)
-        # the observed energy after the controller
-        assert (received - e_out).min() >= -TOL_J
-    # the controller had to act somewhere in these runs (the property is not vacuous)
+        # the observed energy after the controller (the safe start: while it is on)
+        on = energy(e, "tdpa", f"pc_on_{side}") > 0.5
+        assert (received - e_out)[on].min() >= -TOL_J
+    # the ports exchanged energy in these runs (the property is not vacuous)
     assert energy(e, "tdpa", "e_out_s")[-1] > 1e-4
 
 

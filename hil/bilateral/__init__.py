@@ -68,19 +68,22 @@ COLUMNS = ("t", "x_h", "f_h", "x_m", "v_m", "x_s", "v_s", "x_m_rx", "x_s_rx", "x
 COL = {name: i for i, name in enumerate(COLUMNS)}
 
 # forward packet: x_m, v_m, f̂_m, u_s (force control), send time, wave u, energy (wave: sent
-# so far; TDPA: the master port's input energy), delay valid, RLS reset count, passive
-FWD_WIDTH = 10
+# so far; TDPA: the master port's input energy; smith_tdpa: the credit sent so far), delay
+# valid, RLS reset count, passive, the delay in use
+FWD_WIDTH = 11
 # backward packet: x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e, wave w,
 # energy (as forward), the slave's send time
 BWD_WIDTH = 11
-#: columns of BilateralLoop.energy (wave: the channel's energies; TDPA: the ports'), [J], [N],
-#: [m/s]
+#: columns of BilateralLoop.energy (wave: the channel's energies; tdpa and the safe start:
+#: the ports'; smith_tdpa: the ports' and their pools), [J], [N], [m/s]
 ENERGY_COLUMNS = {
     "wave": ("e_u_sent", "e_u_out", "e_w_sent", "e_w_out", "f_port_m", "f_port_s", "xd_sd"),
     "tdpa": ("e_in_m", "e_out_m", "e_in_s", "e_out_s", "e_peer_m", "e_peer_s", "f_port_m",
-             "f_port_s", "e_pc_m", "e_pc_s", "passive"),
+             "f_port_s", "e_pc_m", "e_pc_s", "pc_on_m", "pc_on_s"),
+    "pool": ("e_in_m", "e_out_m", "e_in_s", "e_out_s", "pool_m", "pool_s", "f_port_m",
+             "f_port_s", "sent_m", "sent_s", "got_m", "got_s", "passive"),
 }
-ENERGY_WIDTH = 11
+ENERGY_WIDTH = 13
 
 
 # --------------------------------------------------------------------------------------------

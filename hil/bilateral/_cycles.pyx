@@ -33,7 +33,8 @@ from hil.bilateral._cdob cimport Cdob, HighPass2, cdob_step, highpass2
 from hil.bilateral._environment cimport env_force
 from hil.bilateral._history cimport Ring, lerp, ring_push, ring_slots
 from hil.bilateral._rls cimport Rls, rls_params, rls_update
-from hil.bilateral._tdpa cimport TdpaPort, tdpa_control, tdpa_observe
+from hil.bilateral._tdpa cimport (EnergyPool, TdpaPort, pool_control, pool_observe,
+                                  pool_receive, tdpa_control, tdpa_observe)
 from hil.bilateral._wave cimport WaveRx, wave_receive, wave_slave_velocity
 
 # architectures and compensations (the config's names, mapped by hil.bilateral)
@@ -66,10 +67,10 @@ DELAY_SOURCES = {"correlation": SRC_CORRELATION, "echo": SRC_ECHO, "fused": SRC_
 
 # the packets (hil.bilateral.FWD_WIDTH, BWD_WIDTH): forward x_m, v_m, f̂_m, u_s (force
 # control), send time, wave u, energy (wave: u-energy sent so far; TDPA: the master port's
-# input energy), delay valid (0/1: the RLS may learn), RLS reset count, passive (0/1: the
-# safe start's passivity controller on)
+# input energy; smith_tdpa: the credit sent so far), delay valid (0/1: the RLS may learn), RLS
+# reset count, passive (0/1: the safe start's passivity controller on), the delay in use [s]
 cdef enum:
-    F_X, F_V, F_F, F_U, F_T, F_WAVE, F_ENERGY, F_VALID, F_RESET, F_PASSIVE, FWD_N
+    F_X, F_V, F_F, F_U, F_T, F_WAVE, F_ENERGY, F_VALID, F_RESET, F_PASSIVE, F_DELAY, FWD_N
 # backward x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e, wave w, energy (as
 # forward), the slave's send time
 cdef enum:
@@ -80,7 +81,10 @@ cdef enum:
     EW_U_SENT, EW_U_OUT, EW_W_SENT, EW_W_OUT, EW_F_M, EW_F_S, EW_XD_SD
 cdef enum:
     ET_IN_M, ET_OUT_M, ET_IN_S, ET_OUT_S, ET_PEER_M, ET_PEER_S, ET_F_M, ET_F_S, ET_PC_M,
-    ET_PC_S, ET_PASSIVE, ENERGY_N
+    ET_PC_S, ET_PASSIVE, ET_PASSIVE_S
+cdef enum:
+    EP_IN_M, EP_OUT_M, EP_IN_S, EP_OUT_S, EP_POOL_M, EP_POOL_S, EP_F_M, EP_F_S, EP_SENT_M,
+    EP_SENT_S, EP_GOT_M, EP_GOT_S, EP_PASSIVE, ENERGY_N
 
 # columns of a recorded row (hil.bilateral.COLUMNS)
 cdef enum:
@@ -121,9 +125,12 @@ cdef class _Core:
     # the passivity methods and the safe start
     cdef bint wave, tdpa, safe, pc_on, pc_s, passive, rls_gate, in_transient, delay_valid
     cdef double fallback_conf, reset_rel, reset_count, reset_seen, evidence, evidence_a
+    cdef double blend  # the safe start's share of the prediction in use (0 passive, 1 Smith)
     cdef WaveRx wrx_s, wrx_m
     cdef double wb, wsb, wks, wbs, x_sd, xd_sd, e_u_sent, e_w_sent, w_drift, f_port_m
     cdef TdpaPort pm, ps
+    cdef bint pool_mode
+    cdef EnergyPool qm, qs
     cdef double[:, ::1] energy
     cdef bint record_energy
     cdef HighPass2 hp_x, hp_v
@@ -181,6 +188,7 @@ cdef class _Core:
         self.fallback_conf = c.fallback_confidence
         self.reset_rel = c.rls_reset_delay_change
         self.in_transient = False
+        self.blend = 0.0 if self.safe else 1.0
         self.pc_s = self.pc_on
         self.evidence = 1.0
         self.evidence_a = loop.ts / 0.2  # the shaper's confidence time constant, 0.2 s
@@ -198,6 +206,11 @@ cdef class _Core:
         self.f_port_m = 0.0
         self.pm = TdpaPort(e_in=0.0, e_out=0.0, e_peer=0.0, alpha=0.0, e_pc=0.0)
         self.ps = TdpaPort(e_in=0.0, e_out=0.0, e_peer=0.0, alpha=0.0, e_pc=0.0)
+        self.pool_mode = self.comp == COMP_SMITH_TDPA
+        self.qm = EnergyPool(pool=0.0, sent=0.0, got=0.0, e_in=0.0, e_out=0.0, e_pc=0.0,
+                             power=0.0)
+        self.qs = EnergyPool(pool=0.0, sent=0.0, got=0.0, e_in=0.0, e_out=0.0, e_pc=0.0,
+                             power=0.0)
         a = c.cdob_tv_cutoff_rad_s * loop.ts / (1.0 + c.cdob_tv_cutoff_rad_s * loop.ts)
         self.hp_x = HighPass2(a=a, s1=0.0, s2=0.0)
         self.hp_v = HighPass2(a=a, s1=0.0, s2=0.0)
@@ -354,7 +367,13 @@ cdef class _Core:
         else:
             cv.u_s = rx[F_U]
             echo = rx[F_U]
-        if self.tdpa:
+        if self.pool_mode:
+            # the port force u_s + f̂_s from the slave's energy pool
+            pool_receive(&self.qs, rx[F_ENERGY] if isfinite(rx[F_ENERGY]) else 0.0)
+            f = cv.u_s + cv.fh_s
+            cv.u_s = pool_control(&self.qs, f, cv.v_s, self.ts) - cv.fh_s
+            pkt[B_ENERGY] = self.qs.sent
+        elif self.tdpa:
             # the port force u_s + f̂_s (the motor's, without the bias cancellation)
             self.ps.e_peer = rx[F_ENERGY] if isfinite(rx[F_ENERGY]) else 0.0
             if self.comp == COMP_SMITH_ADAPTIVE:
@@ -493,6 +512,19 @@ cdef class _Core:
         else:
             cv.fpred = cv.f_r + self._env(cv.xp, cv.vp) - self._env(cv.x_r, cv.v_r)
 
+    cdef void _blend(self, CycleVars* cv) noexcept nogil:
+        """The safe start's move between the passive mode and the Smith: the prediction's
+        share goes toward 1 (Smith) or 0 (passive) over one round trip (the delay in use),
+        never switched at once."""
+        cdef double rate = self.ts / (self.delay if self.delay > self.ts else self.ts)
+        if self.passive:
+            self.blend = self.blend - rate if self.blend > rate else 0.0
+        else:
+            self.blend = self.blend + rate if self.blend < 1.0 - rate else 1.0
+        cv.xp = cv.x_r + self.blend * (cv.xp - cv.x_r)
+        cv.vp = cv.v_r + self.blend * (cv.vp - cv.v_r)
+        cv.fpred = cv.f_r + self.blend * (cv.fpred - cv.f_r)
+
     cdef void _compensate(self, CycleVars* cv) noexcept nogil:
         """The compensation's x̃_s, ṽ_s, f̃_s from the slave as received."""
         if self.comp == COMP_CDOB or self.comp == COMP_CDOB_TV:
@@ -500,10 +532,10 @@ cdef class _Core:
         if self.has_mrob:
             self.mrob.measure(self.x_mod)  # the actuation below sets f_prev
             ring_push(&self.hist, self.x_mod, self.mrob.v, -self.mrob.f_ext_est)
-        if self.passive:
-            cv.xp, cv.vp, cv.fpred = cv.x_r, cv.v_r, cv.f_r
-        elif self.smith:
+        if self.smith:
             self._smith(cv)
+            if self.safe:
+                self._blend(cv)
         elif self.comp == COMP_CDOB_TV:
             # the CDOB's corrections high-passed twice: the slave as received at DC
             cv.xp = cv.x_r + highpass2(&self.hp_x, self.cdob.dx)
@@ -588,7 +620,12 @@ cdef class _Core:
         cv.u_m = mn * cv.a_m
         if self.wave:
             cv.u_m = -self.f_port_m
-        if self.tdpa:
+        if self.pool_mode:
+            pool_receive(&self.qm, self.rxs[B_ENERGY] if isfinite(self.rxs[B_ENERGY]) else 0.0)
+            f = cv.u_m + cv.fh_m
+            cv.u_m = pool_control(&self.qm, f, v_m, self.ts) - cv.fh_m
+            pkt[F_ENERGY] = self.qm.sent
+        elif self.tdpa:
             # the port force u_m + f̂_m
             self.pm.e_peer = self.rxs[B_ENERGY] if isfinite(self.rxs[B_ENERGY]) else 0.0
             if self.pc_on:
@@ -598,6 +635,7 @@ cdef class _Core:
         pkt[F_VALID] = 1.0 if self.delay_valid else 0.0
         pkt[F_RESET] = self.reset_count
         pkt[F_PASSIVE] = 1.0 if self.passive else 0.0
+        pkt[F_DELAY] = self.delay
         pkt[F_X] = x_m
         pkt[F_V] = v_m
         pkt[F_F] = cv.fh_m
@@ -646,10 +684,33 @@ cdef class _Core:
             # the DOB's, plus the reaction force it feeds through
             f_pm = cv.f_m - (self.rm.f_dis if self.rm.dob_enabled else 0.0) + cv.fh_m
             f_ps = cv.f_s - (self.rs.f_dis if self.rs.dob_enabled else 0.0) + cv.fh_s
-            tdpa_observe(&self.pm, f_pm, cv.v_m, self.ts)
-            tdpa_observe(&self.ps, f_ps, cv.v_s, self.ts)
-            if self.record_energy:
-                self._record_tdpa(cv.k, f_pm, f_ps)
+            if self.pool_mode:
+                pool_observe(&self.qm, f_pm, cv.v_m, self.ts, self.delay)
+                pool_observe(&self.qs, f_ps, cv.v_s, self.ts,
+                             self.rxm[F_DELAY] if isfinite(self.rxm[F_DELAY]) else 0.0)
+                if self.record_energy:
+                    self._record_pool(cv.k, f_pm, f_ps)
+            else:
+                tdpa_observe(&self.pm, f_pm, cv.v_m, self.ts)
+                tdpa_observe(&self.ps, f_ps, cv.v_s, self.ts)
+                if self.record_energy:
+                    self._record_tdpa(cv.k, f_pm, f_ps)
+
+    cdef void _record_pool(self, Py_ssize_t k, double f_pm, double f_ps) noexcept nogil:
+        cdef double* e = &self.energy[k, 0]
+        e[EP_IN_M] = self.qm.e_in
+        e[EP_OUT_M] = self.qm.e_out
+        e[EP_IN_S] = self.qs.e_in
+        e[EP_OUT_S] = self.qs.e_out
+        e[EP_POOL_M] = self.qm.pool
+        e[EP_POOL_S] = self.qs.pool
+        e[EP_F_M] = f_pm
+        e[EP_F_S] = f_ps
+        e[EP_SENT_M] = self.qm.sent
+        e[EP_SENT_S] = self.qs.sent
+        e[EP_GOT_M] = self.qm.got
+        e[EP_GOT_S] = self.qs.got
+        e[EP_PASSIVE] = 1.0 if self.passive else 0.0
 
     cdef void _record_tdpa(self, Py_ssize_t k, double f_pm, double f_ps) noexcept nogil:
         cdef double* e = &self.energy[k, 0]
@@ -663,7 +724,8 @@ cdef class _Core:
         e[ET_F_S] = f_ps
         e[ET_PC_M] = self.pm.e_pc
         e[ET_PC_S] = self.ps.e_pc
-        e[ET_PASSIVE] = 1.0 if self.passive else 0.0
+        e[ET_PASSIVE] = 1.0 if self.pc_on else 0.0
+        e[ET_PASSIVE_S] = 1.0 if self.pc_s else 0.0
 
     cdef void _record(self, CycleVars* cv, double f_env) noexcept nogil:
         """One row of the record buffer."""

@@ -441,6 +441,7 @@ def _summary(loaded: bl.LoadedBilateral, loop: Any, rec: np.ndarray, outcome: st
     m["wall_s"] = wall
     m["speed_x_realtime"] = m["simulated_s"] / wall if wall > 0 else None
     m["first_valid_s"] = loop.first_valid_s if math.isfinite(loop.first_valid_s) else None
+    m.update(bl.energy_metrics(loaded, loop.energy[:len(rec)] if len(loop.energy) > 1 else None))
     m["outcome"] = outcome
     timing: dict[str, Any] = {"clock": loaded.cfg.clock,
                               "missed_cycles": int(getattr(clock, "missed_cycles", 0)),

@@ -637,3 +637,32 @@ def metrics(loaded: LoadedBilateral, rec: np.ndarray, d1: np.ndarray, d2: np.nda
     both = np.isfinite(col["delay_used"]) & np.isfinite(true) & sel
     out["delay_used_rmse_s"] = _rms(col["delay_used"][both] - true[both]) if both.any() else None
     return out
+
+
+def energy_metrics(loaded: LoadedBilateral, energy: np.ndarray | None) -> dict:
+    """run.json metrics of the passivity methods' energies [J] (none for the others): wave
+    ``channel_energy_min_J`` (the waves' energy in the channel, both directions); tdpa and the
+    safe start ``observed_energy_min_J`` (each side's observed energy after its controller,
+    while the controller is on) and ``controller_dissipated_J``; smith_tdpa
+    ``network_energy_min_J`` (both ports' input less their output)."""
+    if energy is None or not len(energy):
+        return {}
+    comp = loaded.cfg.bilateral.compensation
+    kind = "wave" if comp == "wave" else "pool" if comp == "smith_tdpa" else "tdpa"
+    col = {name: energy[:, i] for i, name in enumerate(ENERGY_COLUMNS[kind])}
+    if kind == "wave":
+        stored = (col["e_u_sent"] - col["e_u_out"]) + (col["e_w_sent"] - col["e_w_out"])
+        return {"channel_energy_min_J": float(np.min(stored)),
+                "channel_energy_end_J": float(stored[-1])}
+    if kind == "pool":
+        net = col["e_in_m"] + col["e_in_s"] - col["e_out_m"] - col["e_out_s"]
+        return {"network_energy_min_J": float(np.min(net)),
+                "network_energy_end_J": float(net[-1])}
+    observed = []
+    for side in ("m", "s"):
+        on = col[f"pc_on_{side}"] > 0.5
+        if on.any():
+            observed.append(float(np.min((col[f"e_peer_{side}"] - col[f"e_out_{side}"])[on])))
+    return {"observed_energy_min_J": min(observed) if observed else None,
+            "controller_dissipated_J": float(col["e_pc_m"][-1] + col["e_pc_s"][-1])}
+

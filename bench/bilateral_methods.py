@@ -15,14 +15,14 @@ contact force f_env on the slave, the measured positions):
 - felt stiffness: the slope of f_h against x_m over the cycles in contact (the wall's true
   force above 0.5 N; least squares), against the wall's Ke: max(k/Ke, Ke/k) (1 is
   transparent; a run that never presses the wall scores infinity);
-- stable: completed, and the peak contact force at most 3x the undelayed run's (the same
-  wall, compensation none, no delay).
+- completed: no safety stop; stable: completed, and the peak contact force at most 3x the
+  undelayed run's (the same wall, compensation none, no delay).
 A method is within 1.2x of the best in a cell when its score is at most 1.2x the best stable
 method's. Printed: per method the share of cells where it is stable, within 1.2x on force,
 on stiffness and on both; and the speed (simulated / wall time) of each method, best of
 ``--speed-runs`` runs of bilateral5b on the direct backend.
 
-    python bench/bilateral_methods.py [--speed-runs 3]
+    python bench/bilateral_methods.py [--speed-runs 3] [--speed-only]
 """
 from __future__ import annotations
 
@@ -85,7 +85,10 @@ def stiffness_score(rec: np.ndarray, ke: float) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--speed-runs", type=int, default=3)
+    ap.add_argument("--speed-only", action="store_true", help="only the speed of each method")
     args = ap.parse_args()
+    if args.speed_only:
+        return speed(args.speed_runs)
     delays = DELAYS
     cells = []
     for arch, name in ARCHS.items():
@@ -103,15 +106,16 @@ def main() -> int:
                     peak = float(np.nanmax(np.abs(res.rec[:, COL["f_env"]])))
                     stable = res.outcome == "completed" and peak <= 3.0 * peak0
                     scores[comp] = (stable, force_score(res.rec, ts),
-                                    stiffness_score(res.rec, ke))
+                                    stiffness_score(res.rec, ke), res.outcome == "completed")
                 cells.append((arch, ke, dname, scores))
     rows = []
     n = len(cells)
     for comp in METHODS:
-        st = fo = sf = both = 0
+        st = fo = sf = both = done = 0
         stable_where_passive = True
         for _, _, _, sc in cells:
-            stable, f, k = sc[comp]
+            stable, f, k, completed = sc[comp]
+            done += completed
             best_f = min((v[1] for v in sc.values() if v[0]), default=np.inf)
             best_k = min((v[2] for v in sc.values() if v[0]), default=np.inf)
             ok_f = stable and f <= 1.2 * best_f
@@ -122,11 +126,11 @@ def main() -> int:
             both += ok_f and ok_k
             if (sc["wave"][0] or sc["tdpa"][0]) and not stable:
                 stable_where_passive = False
-        rows.append([comp, f"{st / n:.0%}", f"{fo / n:.0%}", f"{sf / n:.0%}", f"{both / n:.0%}",
+        rows.append([comp, f"{done / n:.0%}", f"{st / n:.0%}", f"{fo / n:.0%}", f"{sf / n:.0%}", f"{both / n:.0%}",
                      "yes" if stable_where_passive else "no"])
     print(f"{n} cells ({len(ARCHS)} architectures x {len(WALLS)} walls x {len(delays)} delays);"
           f" scores on the recorded truth")
-    print(table(rows, ["method", "stable", "force <= 1.2x best", "stiffness <= 1.2x best",
+    print(table(rows, ["method", "completed", "stable", "force <= 1.2x best", "stiffness <= 1.2x best",
                        "both", "stable wherever wave or tdpa is"]))
     print()
     print("per cell: the best force score / the best stiffness score, and smith_tdpa's")
@@ -143,18 +147,27 @@ def main() -> int:
     print(table(crow, ["architecture", "Ke N/m", "delay", "best force", "best stiffness",
                        "smith_tdpa force / stiffness"]))
     print()
+    return speed(args.speed_runs)
+
+
+def speed(runs: int) -> int:
+    """Each method's simulated / wall time on bilateral5b, the best of ``runs``."""
     srows = []
     for comp in METHODS:
-        best = 0.0
-        for _ in range(args.speed_runs):
-            t0 = time.perf_counter()
+        best = best_cpu = 0.0
+        for _ in range(runs):
+            t0, c0 = time.perf_counter(), time.process_time()
             res = run("bilateral5b-self-correcting-sine", f"bilateral.compensation={comp}")
-            wall = time.perf_counter() - t0
-            best = max(best, res.summary["metrics"]["simulated_s"] / wall)
-        srows.append([comp, f"{best:.0f}x", "PASS" if best >= 100 else "FAIL"])
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            sim = res.summary["metrics"]["simulated_s"]
+            best = max(best, sim / wall)
+            best_cpu = max(best_cpu, sim / cpu) if cpu > 0 else best_cpu
+        srows.append([comp, f"{best:.0f}x", f"{best_cpu:.0f}x",
+                      "PASS" if best >= 100 else "FAIL"])
     print("speed, bilateral5b (8 s at 1 kHz), direct backend, lockstep, best of "
-          f"{args.speed_runs} (whole run_bilateral, target >= 100x)")
-    print(table(srows, ["method", "simulated / wall", "target"]))
+          f"{runs} (whole run_bilateral, target >= 100x on the wall clock; the CPU time of "
+          f"this process beside it, less sensitive to a busy host)")
+    print(table(srows, ["method", "simulated / wall", "simulated / CPU", "target"]))
     return 0
 
 

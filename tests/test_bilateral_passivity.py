@@ -167,3 +167,14 @@ def test_tdpa_controller_acts_where_the_delayed_loop_would_oscillate():
     assert energy(e, "tdpa", "e_pc_s")[-1] + energy(e, "tdpa", "e_pc_m")[-1] > 1e-3
     peak = np.nanmax(np.abs(res.rec[:, COL["f_env"]]))
     assert peak < 0.5 * np.nanmax(np.abs(none.rec[:, COL["f_env"]]))
+
+
+@pytest.mark.parametrize("comp", ["tdpa", "smith_tdpa"])
+def test_no_persistent_drift_after_the_release(comp):
+    """The passivity controllers act on the force, not on the position reference: once the
+    operator has released and holds still, master and slave come back together (four-channel,
+    0.2 s, the run extended to 14 s)."""
+    _, res, _ = run_loop("four_channel", "constant-0.2", comp, "duration_s=14")
+    assert res.outcome == "completed"
+    gap = np.abs(res.rec[-1000:, COL["x_s"]] - res.rec[-1000:, COL["x_m"]])
+    assert gap.max() < 1e-4  # [m]

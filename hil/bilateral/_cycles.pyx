@@ -7,17 +7,26 @@
    stop the run;
 2. :meth:`_Core._measure`: each axis's DOB/RFOB (velocity, reaction force ``f̂ = -f_ext_est``);
 3. :meth:`_Core._slave`: the slave side: the master's packet as received, the architecture's
-   slave law, the environment RLS, the backward packet;
+   slave law (or the wave port, :meth:`_Core._wave_slave`), the passivity controller on the
+   slave's port (``tdpa``, the safe start, ``smith_tdpa``'s pool), the environment RLS (gated
+   and reset by the safe start), the backward packet;
 4. :meth:`_Core._master_rx`, :meth:`_Core._echo_signals`, the delay estimator (Python) and
-   :meth:`_Core._delay`: the slave's packet as received, the echo, the delay the Smith
-   predictor uses;
+   :meth:`_Core._delay` (with the safe start's :meth:`_Core._mode`): the slave's packet as
+   received, the echo, the delay the Smith predictor uses;
 5. :meth:`_Core._compensate`: the compensation's prediction of the slave (``x̃_s, ṽ_s,
-   f̃_s``): one small kernel per method (``_cdob.pxd``, ``_history.pxd``, ``_environment.pxd``);
-6. :meth:`_Core._master`: the architecture's master law and the slave model's own law
-   (``a_model``), the slave model advanced; the forward packet;
-7. :meth:`_Core._actuate`: the operator's hand, each axis's force (``u + f_dis``, clamped);
-   then both drives' ``command()`` (Python);
-8. :meth:`_Core._record`: one row of ``loop.rec`` (``hil.bilateral.COLUMNS``).
+   f̃_s``): one small kernel per method (``_cdob.pxd``, ``_history.pxd``, ``_environment.pxd``;
+   the safe start's :meth:`_Core._blend`);
+6. :meth:`_Core._master`: the architecture's master law (or the wave's master end) and the
+   slave model's own law (``a_model``), the slave model advanced; the passivity controller on
+   the master's port; the forward packet;
+7. :meth:`_Core._actuate`: the operator's hand, each axis's force (``u + f_dis``, clamped; the
+   wave: the port force and the bias cancelled), the passivity observers on the forces
+   applied; then both drives' ``command()`` (Python);
+8. :meth:`_Core._record`: one row of ``loop.rec`` (``hil.bilateral.COLUMNS``); the passivity
+   methods' energies in ``loop.energy`` (``hil.bilateral.ENERGY_COLUMNS``).
+
+The methods' kernels (``_wave.pxd``, ``_tdpa.pxd``, ``_cdob.pxd``, ``_rls.pxd``, ...) are
+inline functions over small structs, each readable alone (docs/bilateral.md, a section each).
 
 The drives, the link (``DelayLine.py_push``/``py_receive``) and the delay estimator
 (``update``) are called through their Python APIs; everything else runs without the GIL on the

@@ -78,7 +78,7 @@ def _estimator(loaded: bl.LoadedBilateral):
     """The delay estimator as the single-axis session builds it (consensus when configured)."""
     cfg = loaded.cfg
     c = cfg.bilateral
-    if c.compensation != "smith_adaptive" and not cfg.estimator.observe:
+    if not (c.compensation in ("smith_adaptive", "smith_tdpa") or cfg.estimator.observe):
         return None
     return make_delay_estimator(replace(loaded.master, estimator=cfg.estimator))
 
@@ -449,6 +449,7 @@ def _summary(loaded: bl.LoadedBilateral, loop: Any, rec: np.ndarray, outcome: st
     m["wall_s"] = wall
     m["speed_x_realtime"] = m["simulated_s"] / wall if wall > 0 else None
     m["first_valid_s"] = loop.first_valid_s if math.isfinite(loop.first_valid_s) else None
+    m.update(bl.energy_metrics(loaded, loop.energy[:len(rec)] if len(loop.energy) > 1 else None))
     m["outcome"] = outcome
     timing: dict[str, Any] = {"clock": loaded.cfg.clock,
                               "missed_cycles": int(getattr(clock, "missed_cycles", 0)),

@@ -8,7 +8,7 @@ axes through the :class:`drivers.protocol.drive.Drive` API only (``sample``/``co
 the drives may be of any backend; the wiring lives in :mod:`hil.bilateral_session`.
 
 Signs: ``f̂ = -RobotSide.f_ext_est`` is the force an axis exerts on what touches it, + along
-+x. Units are SI throughout. The cycles run compiled (:mod:`hil._bilateral`, a few us per
++x. Units are SI throughout. The cycles run compiled (:mod:`hil.bilateral._cycles`, a few us per
 cycle); the operator, the RLS and the history classes here are its state and its reference.
 """
 from __future__ import annotations
@@ -25,8 +25,8 @@ from typing import Any, Literal, Optional
 import numpy as np
 
 from estimator_cy import RobotSide
-from hil._bilateral import run_cycles
 from hil._cycle import DelayLine
+from hil.bilateral._cycles import run_cycles
 from hil.config import (
     ConfigError,
     ContactConfig,
@@ -51,7 +51,16 @@ from hil.trajectory import contact_profile
 from hil.yamlsource import Origin, SourceMap
 
 ARCHITECTURES = ("four_channel", "position_force", "force")
-COMPENSATIONS = ("none", "cdob", "smith", "smith_adaptive")
+#: every compensation (docs/bilateral.md "Compensations"): the thesis's, the field's
+#: (wave variables, time-domain passivity, the time-varying CDOB, the echo-fed Smith) and the
+#: self-correcting Smith inside a passivity layer
+COMPENSATIONS = ("none", "cdob", "smith", "smith_adaptive", "cdob_tv", "smith_echo", "wave",
+                 "tdpa", "smith_tdpa")
+#: the compensations that are a passivity method or run inside one (four_channel and
+#: position_force only)
+PASSIVE_COMPENSATIONS = ("wave", "tdpa", "smith_tdpa")
+#: the compensations fed a delay estimate every cycle
+ADAPTIVE_COMPENSATIONS = ("smith_adaptive", "smith_echo", "smith_tdpa")
 #: the keys that make a scenario bilateral
 BILATERAL_KEYS = ("drives", "operator", "bilateral")
 
@@ -61,10 +70,23 @@ COLUMNS = ("t", "x_h", "f_h", "x_m", "v_m", "x_s", "v_s", "x_m_rx", "x_s_rx", "x
            "rtt_true", "rtt_est", "delay_used", "ke_hat", "penetration", "f_hat_m_rx")
 COL = {name: i for i, name in enumerate(COLUMNS)}
 
-# forward packet: x_m, v_m, f̂_m, u_s (force control), send time
-FWD_WIDTH = 5
-# backward packet: x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e
-BWD_WIDTH = 8
+# forward packet: x_m, v_m, f̂_m, u_s (force control), send time, wave u, energy (wave: sent
+# so far; TDPA: the master port's input energy; smith_tdpa: the credit sent so far), delay
+# valid, RLS reset count, passive, the delay in use
+FWD_WIDTH = 11
+# backward packet: x_s, v_s, f̂_s, echoed signal, echoed send time, Ke, Be, x_e, wave w,
+# energy (as forward), the slave's send time
+BWD_WIDTH = 11
+#: columns of BilateralLoop.energy (wave: the channel's energies; tdpa and the safe start:
+#: the ports'; smith_tdpa: the ports' and their pools), [J], [N], [m/s]
+ENERGY_COLUMNS = {
+    "wave": ("e_u_sent", "e_u_out", "e_w_sent", "e_w_out", "f_port_m", "f_port_s", "xd_sd"),
+    "tdpa": ("e_in_m", "e_out_m", "e_in_s", "e_out_s", "e_peer_m", "e_peer_s", "f_port_m",
+             "f_port_s", "e_pc_m", "e_pc_s", "pc_on_m", "pc_on_s"),
+    "pool": ("e_in_m", "e_out_m", "e_in_s", "e_out_s", "pool_m", "pool_s", "f_port_m",
+             "f_port_s", "sent_m", "sent_s", "got_m", "got_s", "passive"),
+}
+ENERGY_WIDTH = 13
 #: the seed stream of the slave's force-sensor noise (numpy SeedSequence [seed, this])
 FORCE_NOISE_STREAM = 0x5E45
 
@@ -159,7 +181,8 @@ class BilateralControllerConfig:
     """Architecture, compensation and gains (docs/bilateral.md)."""
 
     architecture: Literal["four_channel", "position_force", "force"] = "four_channel"
-    compensation: Literal["none", "cdob", "smith", "smith_adaptive"] = "none"
+    compensation: Literal["none", "cdob", "smith", "smith_adaptive", "cdob_tv", "smith_echo",
+                          "wave", "tdpa", "smith_tdpa"] = "none"
     delay_source: Literal["correlation", "echo", "fused"] = "correlation"
     fused_max_age_s: float = num(0.05, 0.0, unit="s",
                                  doc="fused: the echo while the last feedback is this fresh")
@@ -185,6 +208,26 @@ class BilateralControllerConfig:
     # identified environment (contact), or the free nominal mass (mass; docs/bilateral.md)
     slave_model: Literal["contact", "mass"] = "contact"
     force_reference: ForceReferenceConfig = field(default_factory=ForceReferenceConfig)
+    # the field's methods and the safe start (docs/bilateral.md, a section each)
+    cdob_tv_cutoff_rad_s: float = num(0.3, 0.0, lo_open=True, unit="rad/s",
+                                      doc="cdob_tv: corner of the double high-pass on the "
+                                          "CDOB's correction")
+    wave_impedance_Ns_per_m: float = num(0.0, 0.0, unit="N s/m",
+                                         doc="wave: b; 0 = the slave's PD damping Mn Kv "
+                                             "(impedance matching)")
+    wave_drift_correction_rad_s: float = num(1.0, 0.0, unit="rad/s",
+                                             doc="wave: the slave's desired position pulled "
+                                                 "toward the master's as received")
+    wave_rate_cutoff_rad_s: float = num(20.0, 0.0, lo_open=True, unit="rad/s",
+                                        doc="wave: low-pass on the delay rate from the stamps")
+    safe_start: bool = False
+    rls_reset_delay_change: float = num(0.2, 0.0, lo_open=True,
+                                        doc="safe start: the delay in use this fraction away "
+                                            "from the estimate is a wrong-delay transient "
+                                            "(RLS gated, reset when it ends)")
+    fallback_confidence: float = num(0.5, 0.0, 1.0,
+                                     doc="safe start: below this evidence for the delay "
+                                         "estimate the passive mode returns")
 
 
 @dataclass(frozen=True)
@@ -317,8 +360,13 @@ def load_bilateral_data(data: dict, folder: str | os.PathLike,
             for role in ("master", "slave")]
     _check_pair(axes[0], axes[1], _origin_for(data, "drives.slave"))
     _check_can_bus(axes[0], axes[1], _origin_for(data, "drives.slave"))
-    if cfg.bilateral.compensation == "smith_adaptive" and cfg.bilateral.delay_source == \
-            "correlation" and cfg.estimator.window_s > cfg.duration_s:
+    comp = cfg.bilateral.compensation
+    if comp in PASSIVE_COMPENSATIONS and cfg.bilateral.architecture == "force":
+        raise ConfigError(f"{comp} is for the four_channel and position_force architectures, "
+                          f"not remote force control", "bilateral.compensation",
+                          _origin_for(data, "bilateral"))
+    if comp in ADAPTIVE_COMPENSATIONS and cfg.bilateral.delay_source == \
+            "correlation" and comp != "smith_echo" and cfg.estimator.window_s > cfg.duration_s:
         raise ConfigError("longer than the run", "estimator.window_s",
                           _origin_for(data, "estimator"))
     return LoadedBilateral(cfg, axes[0], axes[1], str(path))
@@ -665,7 +713,8 @@ class BilateralLoop:
         # slave_model contact: the slave model is the nominal slave (its DOB and RFOB, no bias)
         # against the environment model, simulated on the master (docs/bilateral.md)
         self.model_robot: Any = None
-        if c.slave_model == "contact" and c.compensation in ("smith", "smith_adaptive"):
+        if c.slave_model == "contact" and c.compensation in ("smith", "smith_adaptive",
+                                                             "smith_echo", "smith_tdpa"):
             r = loaded.slave.robot
             self.model_robot = RobotSide(ts, r.mass_kg, r.velocity_cutoff_rad_s,
                                          r.dob_cutoff_rad_s, r.dob)
@@ -678,12 +727,16 @@ class BilateralLoop:
         self.fs_noise = None if noise <= 0.0 else np.ascontiguousarray(
             np.random.default_rng([cfg.seed, FORCE_NOISE_STREAM]).normal(0.0, noise, self.n))
         self.rec = np.full((self.n, len(COLUMNS)), np.nan)
+        #: per cycle, the passivity methods' energies (ENERGY_COLUMNS; one row otherwise)
+        passive = c.compensation in PASSIVE_COMPENSATIONS or (
+            c.safe_start and c.compensation == "smith_adaptive")
+        self.energy = np.full((self.n if passive else 1, ENERGY_WIDTH), np.nan)
         self.first_valid_s = math.nan
         self.rows = 0
 
     def run(self, should_stop: Callable[[], bool] = lambda: False) -> BilateralResult:
         """Step both axes, the link and the controllers to the end or a stop (the cycles in
-        the compiled :func:`hil._bilateral.run_cycles`); the rows recorded so far stay in
+        the compiled :func:`hil.bilateral._cycles.run_cycles`); the rows recorded so far stay in
         ``rec`` (and ``rows``) when a drive raises."""
         outcome, reason, k = run_cycles(self, should_stop)
         return BilateralResult(outcome, reason, k, self.rec[:k])
@@ -933,3 +986,32 @@ def _force_control_metrics(loaded: LoadedBilateral, col: dict, fr: np.ndarray) -
     elif bad[-1] + 1 < len(t_after):
         out["contact_force_settling_s"] = float(t_after[bad[-1] + 1] - t_after[0])
     return out
+
+
+def energy_metrics(loaded: LoadedBilateral, energy: np.ndarray | None) -> dict:
+    """run.json metrics of the passivity methods' energies [J] (none for the others): wave
+    ``channel_energy_min_J`` (the waves' energy in the channel, both directions); tdpa and the
+    safe start ``observed_energy_min_J`` (each side's observed energy after its controller,
+    while the controller is on) and ``controller_dissipated_J``; smith_tdpa
+    ``network_energy_min_J`` (both ports' input less their output)."""
+    if energy is None or not len(energy):
+        return {}
+    comp = loaded.cfg.bilateral.compensation
+    kind = "wave" if comp == "wave" else "pool" if comp == "smith_tdpa" else "tdpa"
+    col = {name: energy[:, i] for i, name in enumerate(ENERGY_COLUMNS[kind])}
+    if kind == "wave":
+        stored = (col["e_u_sent"] - col["e_u_out"]) + (col["e_w_sent"] - col["e_w_out"])
+        return {"channel_energy_min_J": float(np.min(stored)),
+                "channel_energy_end_J": float(stored[-1])}
+    if kind == "pool":
+        net = col["e_in_m"] + col["e_in_s"] - col["e_out_m"] - col["e_out_s"]
+        return {"network_energy_min_J": float(np.min(net)),
+                "network_energy_end_J": float(net[-1])}
+    observed = []
+    for side in ("m", "s"):
+        on = col[f"pc_on_{side}"] > 0.5
+        if on.any():
+            observed.append(float(np.min((col[f"e_peer_{side}"] - col[f"e_out_{side}"])[on])))
+    return {"observed_energy_min_J": min(observed) if observed else None,
+            "controller_dissipated_J": float(col["e_pc_m"][-1] + col["e_pc_s"][-1])}
+

@@ -14,9 +14,12 @@ cycle); the operator, the RLS and the history classes here are its state and its
 from __future__ import annotations
 
 import bisect
+import ipaddress
 import itertools
 import math
 import os
+import socket
+import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -285,7 +288,7 @@ def _check_pair(master: RunConfig, slave: RunConfig, origin: Origin | None) -> N
         raise ConfigError(f"the slave drive's port {ds.port!r} is the master's: each drive needs "
                           f"its own port", "drives.slave", origin)
     if dm.kind == "canopen" and dm.node_id == ds.node_id and \
-            (dm.bus.interface, dm.bus.channel) == (ds.bus.interface, ds.bus.channel):
+            _can_bus_key(dm.bus) == _can_bus_key(ds.bus):
         raise ConfigError(f"the slave drive is node {ds.node_id} on {ds.bus.interface} "
                           f"{ds.bus.channel!r}, as the master: each drive needs its own node",
                           "drives.slave", origin)
@@ -295,7 +298,7 @@ def _can_bus_key(bus) -> tuple:
     """What makes two ``drive.bus`` sections one physical bus: interface and channel (and the
     server's host and port for socketcand)."""
     opts = dict(bus.options)
-    extra = (str(opts.get("host", "")), str(opts.get("port", ""))) \
+    extra = (_host_key(str(opts.get("host", ""))), str(opts.get("port", ""))) \
         if bus.interface == "socketcand" else ()
     return (bus.interface, str(bus.channel), *extra)
 
@@ -314,9 +317,39 @@ def _check_can_bus(master: RunConfig, slave: RunConfig, origin: Origin | None) -
 
 
 def _port_key(port: str) -> str:
-    """A serial port or URL compared case-insensitively for its scheme and host."""
+    """A serial port or URL compared case-insensitively for its scheme, its host by address
+    (``socket://localhost:P`` is ``socket://127.0.0.1:P``) and its port."""
     p = port.strip().rstrip("/")
-    return p.lower() if "://" in p else os.path.normpath(p)
+    if "://" not in p:
+        return os.path.normpath(p)
+    url = urllib.parse.urlsplit(p.lower())
+    try:
+        netloc = f"{_host_key(url.hostname or '')}:{url.port}"
+    except ValueError:  # not a number after the colon: left to the drive to refuse
+        netloc = url.netloc
+    return urllib.parse.urlunsplit((url.scheme, netloc, url.path, url.query, url.fragment))
+
+
+def _host_key(host: str) -> str:
+    """A network host as the address it names (a loopback name is 127.0.0.1, so that two
+    names for one server compare equal); the name itself, lower-cased, where it does not
+    resolve."""
+    name = host.strip().strip("[]").lower()
+    try:
+        addr = ipaddress.ip_address(name)
+    except ValueError:
+        try:
+            infos = socket.getaddrinfo(name, None, type=socket.SOCK_STREAM)
+        except (OSError, UnicodeError):
+            return name
+        addrs = sorted({ipaddress.ip_address(str(i[4][0]).split("%")[0]) for i in infos},
+                       key=lambda a: (a.version, a))
+        if not addrs:
+            return name
+        addr = addrs[0]
+    if isinstance(addr, ipaddress.IPv6Address) and addr.ipv4_mapped is not None:
+        addr = addr.ipv4_mapped
+    return "127.0.0.1" if addr.is_loopback else str(addr)
 
 
 # --------------------------------------------------------------------------------------------

@@ -305,6 +305,42 @@ def test_one_bus_with_two_settings_exits_2(capsys, tmp_path):
     assert code == 2 and "drives.slave" in err and "drive.bus" in err
 
 
+def test_one_hub_named_two_ways_is_one_bus_exits_2(capsys, tmp_path):
+    """127.0.0.1 for the master and localhost for the slave name one socketcand server: one bus
+    with two drive.bus sections (issue 21 E1: it ran as two buses, two SYNCs per cycle)."""
+    slave = tmp_path / "slave.yaml"
+    slave.write_text(f"include: {ROOT / HUB[1]}\ndrive:\n  bus:\n    options: {{host: localhost}}\n")
+    p = scenario_with(tmp_path, ROOT / HUB[0], slave)
+    code, _, err = cli(capsys, "check", str(p))
+    assert code == 2 and "drives.slave" in err and "drive.bus" in err, err
+    # the same node on that hub named two ways: one node twice
+    same = tmp_path / "same.yaml"
+    same.write_text(f"include: {ROOT / HUB[0]}\ndrive:\n  bus:\n    options: {{host: localhost}}\n")
+    code, _, err = cli(capsys, "check", str(scenario_with(tmp_path, ROOT / HUB[0], same)))
+    assert code == 2 and "drives.slave" in err and "node 5" in err, err
+
+
+def test_one_node_id_on_two_hubs_is_two_buses(capsys, tmp_path):
+    """Node 5 on two socketcand servers (other ports) is two nodes on two buses."""
+    other = tmp_path / "other.yaml"
+    other.write_text(f"include: {ROOT / HUB[0]}\ndrive:\n  bus:\n    options: {{port: 29538}}\n")
+    code, _, err = cli(capsys, "check", str(scenario_with(tmp_path, ROOT / HUB[0], other)))
+    assert code == 0, err
+
+
+def test_one_serial_socket_named_two_ways_exits_2(capsys, tmp_path):
+    """socket://localhost:P and socket://127.0.0.1:P are one port (issue 21 E1)."""
+    slave = tmp_path / "slave.yaml"
+    master = DRIVES / "virtual-servo-tcp-master.yaml"
+    port = next(ln.split("socket://")[1].split('"')[0] for ln in master.read_text().splitlines()
+                if "socket://" in ln and not ln.lstrip().startswith("#"))
+    slave.write_text(f"include: {DRIVES / 'virtual-servo-tcp-slave.yaml'}\n"
+                     f"drive: {{port: 'socket://localhost:{port.split(':')[1]}'}}\n")
+    p = scenario_with(tmp_path, master, slave)
+    code, _, err = cli(capsys, "check", str(p))
+    assert code == 2 and "drives.slave" in err and "port" in err, err
+
+
 def test_hil_servo_two_files_refuses_one_node_id_twice_and_two_buses(capsys, tmp_path):
     master = str(ROOT / HUB[0])
     code, _, err = cli(capsys, "servo", master, master)

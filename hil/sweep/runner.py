@@ -393,9 +393,14 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
             "columns": [n for n, _ in columns], "status": "running",
             "points": {"total": res.total, "to_run": todo, "skipped": res.skipped},
             "timing": {"started_unix": t_start}, "earlier_runs": history}
-    _write_json(out / SWEEP_JSON, info)
+    try:
+        table.open()  # before sweep.json: a journal its Parquet copy refuses changes nothing
+        _write_json(out / SWEEP_JSON, info)
+    except BaseException:
+        table.close()
+        plan_path.unlink(missing_ok=True)
+        raise
     bar = Progress(spec.name, res.total, res.skipped, progress)
-    table.open()
     t_run = time.perf_counter()
     record_root = out / "points" if record else None
     results = None

@@ -90,6 +90,7 @@ class ResultsTable:
     def open(self) -> None:
         """Open the journal for appending and start the Parquet file with the rows already
         in the journal."""
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -101,7 +102,10 @@ class ResultsTable:
             self._csv.flush()
         self._writer = pq.ParquetWriter(self._tmp, self.schema())
         if not fresh:
-            self._copy_journal()
+            try:
+                self._copy_journal()
+            except (pa.ArrowInvalid, UnicodeDecodeError) as exc:
+                self._refuse(exc)
 
     def schema(self):
         import pyarrow as pa
@@ -123,6 +127,17 @@ class ResultsTable:
         for batch in reader:
             if batch.num_rows:
                 self._writer.write_batch(batch.select(self.names))
+
+    def _refuse(self, exc: Exception) -> None:
+        """Close what :meth:`open` opened and raise :class:`TableMismatch` for a journal
+        that its Parquet copy refuses (a cell of the wrong type)."""
+        self._writer.close()
+        self._writer = None
+        self._tmp.unlink(missing_ok=True)
+        self._csv.close()
+        self._csv = None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise TableMismatch(f"{self.csv_path}: {first}: a damaged journal") from None
 
     def append(self, row: dict) -> None:
         """Write one row (missing columns empty, values coerced to the column types)."""
@@ -157,20 +172,52 @@ class ResultsTable:
 
 def read_journal(path: str | os.PathLike, id_column: str = "point_id") -> tuple:
     """(header, point ids) of a results.csv journal, after cutting a half-written last line
-    (a sweep killed mid-write); (None, empty set) when there is none yet."""
+    (a sweep killed mid-write); (None, empty set) when there is none yet.
+
+    Raises :class:`TableMismatch` (the file untouched) for a file that is not a sweep's table
+    (no ``id_column`` in its first line) and for a damaged one: bytes that are not UTF-8, a
+    row with another number of fields than the header."""
     path = Path(path)
     if not path.exists() or path.stat().st_size == 0:
         return None, set()
+    _check_header(path, id_column)
     _repair(path)
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.reader(fh)
+    with open(path, "rb") as fh:
+        reader = csv.reader(_decoded(fh, path))
         header = next(reader, None)
         if header is None:
             return None, set()
-        if id_column not in header:
-            raise TableMismatch(f"{path} has no {id_column} column: not a sweep's table")
         i = header.index(id_column)
-        return header, {row[i] for row in reader if len(row) == len(header)}
+        done = set()
+        for row in reader:
+            if len(row) != len(header):
+                raise TableMismatch(f"{path} line {reader.line_num}: {len(row)} fields, the "
+                                    f"header has {len(header)}: a damaged journal")
+            done.add(row[i])
+        return header, done
+
+
+def _decoded(fh, path: Path):
+    """The lines of a binary file as text; :class:`TableMismatch` naming the line that is
+    not UTF-8."""
+    for n, raw in enumerate(fh, 1):
+        try:
+            yield raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise TableMismatch(f"{path} line {n}: not UTF-8 text: a damaged journal, not "
+                                f"one a sweep wrote") from None
+
+
+def _check_header(path: Path, id_column: str) -> None:
+    """Refuse a file whose first line (the first MiB) is not a header with ``id_column``."""
+    with open(path, "rb") as fh:
+        first = fh.read(1 << 20).partition(b"\n")[0]
+    try:
+        header = next(csv.reader([first.decode("utf-8")]), [])
+    except UnicodeDecodeError:
+        header = []
+    if id_column not in header:
+        raise TableMismatch(f"{path} has no {id_column} column: not a sweep's table")
 
 
 def mismatch_message(path, header: list[str], names: list[str]) -> str:
@@ -181,17 +228,21 @@ def mismatch_message(path, header: list[str], names: list[str]) -> str:
 
 
 def _repair(path: Path) -> None:
-    """Cut a last line that a killed sweep left half-written."""
+    """Cut a last line that a killed sweep left half-written: everything after the last
+    newline, however far back it is (a crash can leave a long tail of NUL bytes)."""
     size = path.stat().st_size
     with open(path, "rb+") as fh:
-        fh.seek(-1, os.SEEK_END)
-        if fh.read(1) == b"\n":
-            return
-        block = min(size, 1 << 20)
-        fh.seek(size - block)
-        tail = fh.read(block)
-        cut = tail.rfind(b"\n")
-        fh.truncate(size - block + cut + 1 if cut >= 0 else 0)
+        end = size
+        while end > 0:
+            start = max(0, end - (1 << 20))
+            fh.seek(start)
+            cut = fh.read(end - start).rfind(b"\n")
+            if cut >= 0:
+                if start + cut + 1 < size:
+                    fh.truncate(start + cut + 1)
+                return
+            end = start
+        fh.truncate(0)
 
 
 def read_columns(path: str | os.PathLike, columns: list[str]) -> dict[str, list]:

@@ -3,7 +3,14 @@ a damaged journal is refused in one line and never cut beyond its half-written l
 foreign file is refused before anything is written to it."""
 from __future__ import annotations
 
+import contextlib
+import signal
+import socket
+import subprocess
+import sys
 import textwrap
+import threading
+from pathlib import Path
 
 import pytest
 
@@ -119,3 +126,103 @@ def test_header_without_newline_is_a_journal_with_no_rows(tmp_path, journal):
     p.write_bytes(journal.splitlines()[0])
     header, done = read_journal(p)
     assert (header, done) == (None, set()) and p.read_bytes() == b""
+
+
+# -- --scheduler at something that is not a dask scheduler ----------------------------------
+
+HIL = [str(Path(sys.executable).with_name("hil"))]
+
+
+@contextlib.contextmanager
+def mute_listener(greeting: bytes = b""):
+    """A loopback TCP server that accepts every connection, sends ``greeting`` (the hub sends
+    ``< hi >``) and then says nothing: the port."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(16)
+    conns: list = []
+    stop = threading.Event()
+
+    def serve():
+        srv.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                continue
+            if greeting:
+                c.sendall(greeting)
+            conns.append(c)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        yield srv.getsockname()[1]
+    finally:
+        stop.set()
+        t.join(5)
+        for c in conns:
+            c.close()
+        srv.close()
+
+
+def run_hil(tmp_path, *argv, timeout=50, interrupt_after=None):
+    """``hil ARGV`` in a subprocess: (exit code, stderr); None for the code when it did not end
+    within ``timeout`` s (SIGINT after ``interrupt_after`` s when given)."""
+    proc = subprocess.Popen([*HIL, *argv], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, errors="replace")
+    try:
+        if interrupt_after is not None:
+            try:
+                proc.wait(interrupt_after)
+            except subprocess.TimeoutExpired:
+                proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=timeout)
+        return proc.returncode, err
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+        return None, err
+
+
+@pytest.mark.parametrize("address", ["tcp://127.0.0.1:abc", "inproc://x", "tcp://:8786",
+                                     "tcp://127.0.0.1:99999"])
+def test_a_malformed_scheduler_address_is_one_line_and_ends(tmp_path, address):
+    """E4: the one-line error, then no 60 s wait and no 'Exception ignored' traceback of a
+    half-made client."""
+    pytest.importorskip("distributed")
+    code, err = run_hil(tmp_path, "sweep", str(spec_file(tmp_path)), "--scheduler", address,
+                        "--quiet", "--out", str(tmp_path / "out"))
+    assert code == 2, (code, err)
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    assert len(err.strip().splitlines()) == 1 and "--scheduler" in err, err
+
+
+@pytest.mark.parametrize("greeting", [b"", b"< hi >"])
+def test_a_scheduler_address_that_does_not_speak_dask_is_refused_in_bounded_time(greeting):
+    """E5: a loopback service that accepts and then says nothing (or greets like the hub):
+    refused after the timeout, not a hang (the engine built in a subprocess with a 2 s
+    timeout, given 60 s)."""
+    pytest.importorskip("distributed")
+    with mute_listener(greeting) as port:
+        code = ("from hil.sweep.engines import DaskCluster\n"
+                "try:\n"
+                f"    DaskCluster('tcp://127.0.0.1:{port}', timeout_s=2.0)\n"
+                "except TimeoutError as exc:\n"
+                "    print('refused:', exc)\n")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           timeout=60)
+    assert r.returncode == 0 and "refused:" in r.stdout, (r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr and "Exception ignored" not in r.stderr, r.stderr
+
+
+def test_sigint_while_waiting_for_a_mute_scheduler_ends_the_process(tmp_path):
+    """E5: SIGINT while the sweep waits on a service that does not answer: "interrupted" and the
+    process ends (it lived on)."""
+    pytest.importorskip("distributed")
+    with mute_listener(b"< hi >") as port:
+        code, err = run_hil(tmp_path, "sweep", str(spec_file(tmp_path)), "--scheduler",
+                            f"tcp://127.0.0.1:{port}", "--quiet", "--out", str(tmp_path / "o"),
+                            timeout=40, interrupt_after=5)
+    assert code is not None, f"still running 40 s after SIGINT: {err}"
+    assert code != 0 and "Traceback" not in err and "Exception ignored" not in err, err

@@ -12,10 +12,12 @@ goes on.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import multiprocessing as mp
 import os
 import signal
+import urllib.parse
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -224,8 +226,16 @@ class DaskCluster:
             raise RuntimeError("--scheduler needs dask.distributed: "
                                "pip install 'smith-hil[sweep]'") from None
         self.address = address
+        _check_address(address)
+        if address.startswith("tcp://"):
+            _probe(address, timeout_s)
         self.client = Client(address, timeout=f"{timeout_s}s", set_as_default=False)
-        self.client.wait_for_workers(1, timeout=timeout_s)
+        try:
+            self.client.wait_for_workers(1, timeout=timeout_s)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                self.client.close(timeout=timeout_s)
+            raise
         self.workers = max(1, sum(self.client.nthreads().values()))
         self.inflight = int(inflight or INFLIGHT_PER_WORKER * self.workers)
         self._tag = uuid.uuid4().hex[:8]
@@ -279,6 +289,51 @@ class DaskCluster:
 
     def close(self) -> None:
         self.client.close()
+
+
+def _check_address(address: str) -> None:
+    """``tcp://HOST:PORT`` or ``tls://HOST:PORT`` with a port in 1-65535, else ValueError (a
+    scheduler of another process cannot be ``inproc://``)."""
+    url = urllib.parse.urlsplit(address)
+    if url.scheme not in ("tcp", "tls"):
+        raise ValueError(f"a scheduler of another process is tcp://HOST:PORT or "
+                         f"tls://HOST:PORT, not {url.scheme}://")
+    try:
+        port = url.port
+    except ValueError:
+        port = None
+    if not url.hostname or port is None or not 0 < port < 65536:
+        raise ValueError("expected tcp://HOST:PORT with a port number in 1-65535")
+
+
+def _probe(address: str, timeout_s: float) -> None:
+    """Ask ``address`` for its identity over dask's protocol, all within ``timeout_s``: a
+    service that accepts but does not answer as a scheduler is refused (TimeoutError,
+    RuntimeError) before a Client is made, so none is left half-made."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def identity():
+        comm = await connect(address, timeout=timeout_s)
+        try:
+            await comm.write({"op": "identity"})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    try:
+        reply = asyncio.run(asyncio.wait_for(identity(), timeout_s))
+    except TimeoutError:
+        raise TimeoutError(f"no dask scheduler answered within {timeout_s:g} s (the port "
+                           f"accepts connections but does not speak dask's protocol)") from None
+    except OSError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - whatever a foreign protocol makes dask raise
+        raise RuntimeError(f"not a dask scheduler ({type(exc).__name__})") from None
+    kind = reply.get("type") if isinstance(reply, dict) else None
+    if kind != "Scheduler":
+        raise RuntimeError(f"not a dask scheduler (it says it is {kind!r})")
 
 
 def make_engine(workers: int | None = None, scheduler: str | None = None):

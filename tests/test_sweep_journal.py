@@ -4,6 +4,7 @@ foreign file is refused before anything is written to it."""
 from __future__ import annotations
 
 import contextlib
+import json
 import signal
 import socket
 import subprocess
@@ -226,3 +227,26 @@ def test_sigint_while_waiting_for_a_mute_scheduler_ends_the_process(tmp_path):
                             timeout=40, interrupt_after=5)
     assert code is not None, f"still running 40 s after SIGINT: {err}"
     assert code != 0 and "Traceback" not in err and "Exception ignored" not in err, err
+
+
+# -- the command line over the spec ---------------------------------------------------------
+
+def test_command_line_set_wins_over_the_specs_set(tmp_path, capsys):
+    """E10: --set duration_s=0.3 over a spec whose set: has duration_s 0.2 (it was ignored)."""
+    code, text = sweep_cli(capsys, tmp_path, "--set", "duration_s=0.3", "--record")
+    assert code == 0, text
+    runs = [json.loads(p.read_text()) for p in (tmp_path / "out" / "points").glob("*/run.json")]
+    assert len(runs) == 4 and {r["config"]["duration_s"] for r in runs} == {0.3}
+
+
+def test_command_line_set_below_a_specs_set_key_wins(tmp_path, capsys):
+    """--set link.round_trip.delay_s=0.15 over a spec whose set: gives the whole link.round_trip."""
+    spec = TINY.replace("set: {duration_s: 0.2}", "set: {duration_s: 0.2, link.round_trip: "
+                        "{kind: constant, delay_s: 0.1}}")
+    code = main(["sweep", str(spec_file(tmp_path, spec)), "--out", str(tmp_path / "out"),
+                 "--workers", "0", "--quiet", "--no-plots", "--record",
+                 "--set", "link.round_trip.delay_s=0.15"])
+    assert code == 0, capsys.readouterr().err
+    runs = [json.loads(p.read_text()) for p in (tmp_path / "out" / "points").glob("*/run.json")]
+    assert len(runs) == 4
+    assert {r["config"]["link"]["round_trip"]["delay_s"] for r in runs} == {0.15}

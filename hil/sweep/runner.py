@@ -21,9 +21,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hil.config import ConfigError
+from hil.config import ConfigError, parse_override
 from hil.sweep import point as pointmod
-from hil.sweep.spec import SweepSpec, blame, check_axes, resolve
+from hil.sweep.spec import SweepSpec, _plain, blame, check_axes, resolve
 from hil.sweep.table import (
     CSV_NAME,
     PARQUET_NAME,
@@ -340,6 +340,21 @@ def _lost(task: tuple, reason: str) -> tuple:
     return index, key, {"outcome": "error", "error": reason}
 
 
+def _command_line_last(spec: SweepSpec, extra: tuple[str, ...]) -> SweepSpec:
+    """``spec`` with the command-line overrides that touch a key of its ``set:`` (the same
+    key, one above or below it) appended to ``set:``: the command line comes after ``set:``
+    (docs/sweeps.md). The base has every command-line override already."""
+    keys = [k for k, _ in spec.set_overrides]
+    more = []
+    for text in extra:
+        parts, value = parse_override(text)
+        key = ".".join(parts)
+        if any(key == k or key.startswith(k + ".") or k.startswith(key + ".") for k in keys):
+            more.append((key, _plain(value)))
+    return dataclasses.replace(spec, set_overrides=spec.set_overrides + tuple(more)) \
+        if more else spec
+
+
 def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
               extra: tuple[str, ...] = (), record: bool = False, fresh: bool = False,
               progress: bool = True, plots: bool = True) -> SweepResult:
@@ -357,6 +372,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
     extra = tuple(extra) + ('clock="lockstep"',)
     res = SweepResult(out, total=spec.n_points)
     base = check_axes(spec, extra)
+    spec = _command_line_last(spec, extra)
     if base["drive"]["kind"] != "direct":
         raise ConfigError(f"a sweep runs on the direct backend; the base uses "
                           f"{base['drive']['kind']!r}", "drive.kind", Origin(spec.base))

@@ -441,9 +441,10 @@ class CanopenDrive(Cia402Drive):
         """``drive.pdo: auto``: write the session's mapping (:mod:`drivers.pdo_auto`)."""
         from drivers import pdo_auto
 
+        self._pdo_originals = []  # filled before the first write: a failure there is undone
         try:
-            self._pdo_originals = pdo_auto.auto_map(
-                self._read, self._write, self.node_id, self.identity.get("vendor_id"))
+            pdo_auto.auto_map(self._read, self._write, self.node_id,
+                              self.identity.get("vendor_id"), self._pdo_originals)
         except ValueError as exc:
             raise DriveError(f"{self.where}: drive.pdo auto: {exc}") from None
         log.info("%s: PDOs remapped (%d written)", self.where, len(self._pdo_originals))

@@ -141,12 +141,15 @@ def _cob_for(pdo: PdoParams, node_id: int) -> int:
     return cob
 
 
-def auto_map(read: Read, write: Write, node_id: int,
-             vendor_id: int | None) -> list[PdoParams]:
+def auto_map(read: Read, write: Write, node_id: int, vendor_id: int | None,
+             originals: list[PdoParams] | None = None) -> list[PdoParams]:
     """Write the session's mapping; returns the original parameters of every PDO written
-    (for :func:`restore`). A drive without RPDO1 or TPDO1/TPDO2 is a ValueError."""
+    (for :func:`restore`). Every PDO is read, and a drive without RPDO1 or TPDO1/TPDO2
+    refused (ValueError), before the first write; ``originals``, where given, holds the
+    PDOs to be written before the first write, so that a failure or an interrupt inside the
+    remap can be undone."""
     layout = session_layout(read, vendor_id)
-    originals: list[PdoParams] = []
+    plan: list[tuple[PdoParams, tuple[int, ...] | None]] = []  # entries None: invalidate
     for kind in ("RPDO", "TPDO"):
         have = {p.number: p for p in read_pdos(read, kind)}
         want = layout[kind]
@@ -155,14 +158,17 @@ def auto_map(read: Read, write: Write, node_id: int,
             raise ValueError(f"the drive has no {kind}{lacking[0]} (0x"
                              f"{(0x1400 if kind == 'RPDO' else 0x1800) + lacking[0] - 1:04X})")
         for number, pdo in have.items():
-            entries = want.get(number)
-            if entries is not None:
-                originals.append(pdo)
-                write_mapping(write, pdo, _cob_for(pdo, node_id), entries)
-            elif kind == "TPDO" and pdo.valid:
-                originals.append(pdo)
-                write(pdo.com, 1, U32, pdo.cob_raw | COB_ID_INVALID,
-                      f" (TPDO{number} COB-ID invalid: not used by the session)")
+            if want.get(number) is not None or (kind == "TPDO" and pdo.valid):
+                plan.append((pdo, want.get(number)))
+    if originals is None:
+        originals = []
+    originals.extend(pdo for pdo, _ in plan)
+    for pdo, entries in plan:
+        if entries is not None:
+            write_mapping(write, pdo, _cob_for(pdo, node_id), entries)
+        else:
+            write(pdo.com, 1, U32, pdo.cob_raw | COB_ID_INVALID,
+                  f" (TPDO{pdo.number} COB-ID invalid: not used by the session)")
     return originals
 
 

@@ -165,6 +165,67 @@ def test_a_refused_entry_names_the_object(scripted):
     assert table[(0x1400, 1)] == (U32, 0x201) and table[(0x1A00, 0)] == (U8, 3)
 
 
+def _tpdo1_status_and_position(table: dict) -> dict:
+    """TPDO1 mapping statusword + position only (count 2, sub 3 unused)."""
+    table[(0x1A00, 0)] = (U8, 2)
+    table[(0x1A00, 3)] = (U32, 0)
+    return dict(pdo_keys(table))
+
+
+def _failing_at(bus, head: bytes, exc: BaseException | None):
+    """Make the scripted drive refuse (``exc`` None: an SDO abort) or interrupt (raise ``exc``
+    once, no answer: SIGINT mid-remap) the first download to ``head`` (index, sub)."""
+    real = bus._sdo
+    fired = []
+
+    def hook(req):
+        if req[0] & 0xE0 == 0x20 and req[1:4] == head and not fired:
+            fired.append(req)
+            if exc is not None:
+                raise exc
+            bus.put(0x581, b"\x80" + req[1:4] + b"\x41\x00\x04\x06")
+            return
+        real(req)
+
+    bus._sdo = hook
+    return fired
+
+
+@pytest.mark.parametrize("exc", [None, KeyboardInterrupt()], ids=["refused", "sigint"])
+def test_a_failure_inside_the_remap_restores_the_drives_mapping(scripted, exc):
+    """E6: restore_pdo covers a set-up that fails inside the remap (a refused 0x1A00:03, or
+    SIGINT there): TPDO1 is the drive's statusword + position again, valid (it was left
+    invalid and empty: the originals were recorded only after auto_map returned)."""
+    table = remap_table()
+    before = _tpdo1_status_and_position(table)
+    drv, bus = scripted(table, pdo="auto", restore_pdo=True)
+    fired = _failing_at(bus, b"\x00\x1A\x03", exc)
+    with pytest.raises(DriveError if exc is None else KeyboardInterrupt):
+        drv.open()
+    assert fired
+    after = pdo_keys(table)
+    for key in [(0x1A00, 3), (0x1A01, 4)]:  # beyond the count: what was written may stay
+        after.pop(key, None)
+        before.pop(key, None)
+    assert after == before
+    assert table[(0x1800, 1)] == (U32, 0x181)  # TPDO1 valid
+
+
+def test_a_drive_lacking_a_tpdo_after_the_rpdo_was_written_is_restored(scripted):
+    """A drive without TPDO2 is refused before any PDO is written (the RPDO was remapped
+    first, then left so)."""
+    table = remap_table()
+    for key in [k for k in table if k[0] in (0x1801, 0x1A01)]:
+        del table[key]
+    table[(0x1600, 0)] = (U8, 2)  # the drive's RPDO1: controlword + target torque
+    table[(0x1600, 3)] = (U32, 0)
+    before = dict(pdo_keys(table))
+    drv, bus = scripted(table, pdo="auto", restore_pdo=True)
+    with pytest.raises(DriveError, match="no TPDO2"):
+        drv.open()
+    assert pdo_keys(table) == before
+
+
 # -- the virtual servo node refuses what a real node refuses ----------------------------------
 @pytest.fixture
 def node_peer():

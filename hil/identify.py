@@ -88,6 +88,70 @@ class IdentifyResult:
     data: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
+#: bounds of the options (:func:`check_options`): fastest sweep [m/s], shortest stroke [m]
+#: (two of the shortest ripple period the fit searches, 2 mm), shortest excitation [s] (two
+#: periods of the lowest tone, 2 Hz, and the 0.2 s ramps), longest plan [s] and [cycles] (the
+#: plan and the recording are held in memory)
+MAX_SPEED_M_S = 10.0
+MIN_STROKE_M = 0.004
+MIN_EXCITATION_S = 1.0
+MAX_PLAN_S = 600.0
+MAX_PLAN_CYCLES = 10_000_000
+
+
+def _move_seconds(dist: float, vmax: float, acc: float) -> float:
+    """Length of a trapezoidal (or triangular) move of ``dist`` [m] as :func:`_move` plans it."""
+    if dist <= 0.0:
+        return 0.0
+    if vmax * vmax / acc > dist:
+        return 2.0 * math.sqrt(dist / acc)
+    return dist / vmax + vmax / acc
+
+
+def plan_seconds(opts: IdentifyOptions) -> float:
+    """The plan's length [s] (the move from the start position to the stroke aside)."""
+    slow = min(opts.speeds_m_s)
+    total = 3 * opts.settle_s + opts.excitation_s + 0.2
+    total += 2 * _move_seconds(opts.stroke_m / 2, slow, opts.accel_m_s2)
+    for v in opts.speeds_m_s:
+        total += 2 * (_move_seconds(opts.stroke_m, v, opts.accel_m_s2) + 0.15)
+    return total
+
+
+def check_options(opts: IdentifyOptions, ts: float, max_force_N: float) -> None:
+    """ValueError, naming the command-line option, for options out of their bounds (the
+    constants above): every number finite, speeds in (0, MAX_SPEED_M_S], the excitation's
+    peak at most ``max_force_N`` (safety.force_limit_N), the plan at most MAX_PLAN_S and
+    MAX_PLAN_CYCLES."""
+    def finite(flag: str, value: float, lo: float = 0.0, hi: float = math.inf) -> None:
+        if not (math.isfinite(value) and lo < value <= hi):
+            bounds = f"in ({lo:g}, {hi:g}]" if math.isfinite(hi) else f"a number > {lo:g}"
+            raise ValueError(f"{flag} {value:g}: must be {bounds}")
+
+    finite("--force-limit", opts.force_limit_N)
+    if not opts.speeds_m_s:
+        raise ValueError("--speeds: give at least one speed [m/s]")
+    for v in opts.speeds_m_s:
+        finite("--speeds", v, hi=MAX_SPEED_M_S)
+    if not (math.isfinite(opts.stroke_m) and opts.stroke_m >= MIN_STROKE_M):
+        raise ValueError(f"--stroke {opts.stroke_m:g}: must be at least {MIN_STROKE_M:g} m "
+                         f"(two of the shortest bias ripple period the fit looks for)")
+    if not math.isfinite(opts.center_m):
+        raise ValueError(f"--center {opts.center_m:g}: must be a finite position [m]")
+    finite("--excitation", opts.excitation_N, hi=max_force_N)
+    if not (math.isfinite(opts.excitation_s) and opts.excitation_s >= MIN_EXCITATION_S):
+        raise ValueError(f"--excitation-time {opts.excitation_s:g}: must be at least "
+                         f"{MIN_EXCITATION_S:g} s (two periods of the lowest tone)")
+    seconds = plan_seconds(opts)
+    if seconds > MAX_PLAN_S:
+        raise ValueError(f"the run would last {seconds:.4g} s, more than {MAX_PLAN_S:g} s: "
+                         f"shorten --excitation-time or --stroke, or use fewer or faster "
+                         f"--speeds")
+    if seconds / ts > MAX_PLAN_CYCLES:
+        raise ValueError(f"the run would take {seconds / ts:.3g} cycles at {ts:g} s, more "
+                         f"than {MAX_PLAN_CYCLES:.0e} (held in memory)")
+
+
 # -- the plan ------------------------------------------------------------------------------
 def _move(x0: float, x1: float, vmax: float, acc: float, ts: float):
     """Trapezoidal move: positions, velocities, accelerations, constant-velocity mask."""
@@ -178,6 +242,7 @@ def run_identification(drive: Drive, *, sample_time_s: float, mass_guess_kg: flo
     The drive is disabled and closed on every ending; KeyboardInterrupt is re-raised after.
     """
     ts = sample_time_s
+    check_options(opts, ts, drive.force_limit_N)
     lo, hi = opts.center_m - opts.stroke_m / 2, opts.center_m + opts.stroke_m / 2
     margin = 0.002
     if lo < min_position_m + margin or hi > max_position_m - margin:
@@ -483,6 +548,10 @@ def yaml_sections(params: dict[str, Estimate], *, virtual: bool) -> str:
     return "\n".join(out) + "\n"
 
 
+#: what an identification writes into its directory (``hil identify --force`` replaces these)
+OUTPUT_FILES = ("identify.yaml", "identify.json", "bias.png", "friction.png", "mass.png")
+
+
 def write_outputs(result: IdentifyResult, out_dir: Path, *, virtual: bool) -> Path:
     """identify.yaml and identify.json in ``out_dir``; returns the YAML's path."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -495,5 +564,5 @@ def write_outputs(result: IdentifyResult, out_dir: Path, *, virtual: bool) -> Pa
     return path
 
 
-__all__ = ["Estimate", "IdentifyOptions", "IdentifyResult", "build_plan", "fit",
-           "run_identification", "write_outputs", "yaml_sections"]
+__all__ = ["OUTPUT_FILES", "Estimate", "IdentifyOptions", "IdentifyResult", "build_plan", "check_options",
+           "fit", "plan_seconds", "run_identification", "write_outputs", "yaml_sections"]

@@ -156,3 +156,54 @@ def test_interrupt_disables_the_drive_and_propagates():
     with pytest.raises(KeyboardInterrupt):
         _run(_Wrapped(inner, 300, "interrupt"), cfg)
     assert not inner.enabled and not inner.is_open
+
+
+@pytest.mark.parametrize("args, named", [
+    (["--excitation-time", "1e9"], "--excitation-time"),
+    (["--excitation-time", "inf"], "--excitation-time"),
+    (["--excitation-time", "nan"], "--excitation-time"),
+    (["--excitation-time", "0.01"], "--excitation-time"),
+    (["--speeds", "1e308"], "--speeds"),
+    (["--speeds", "inf"], "--speeds"),
+    (["--speeds", "nan"], "--speeds"),
+    (["--speeds", "1e-9"], "--speeds"),
+    (["--speeds", ",".join(["0.1"] * 5000)], "--speeds"),
+    (["--stroke", "1e-300"], "--stroke"),
+    (["--stroke", "nan"], "--stroke"),
+    (["--center", "nan"], "--center"),
+    (["--center=-inf"], "--center"),
+    (["--excitation", "1e308"], "--excitation"),
+    (["--excitation", "nan"], "--excitation"),
+    (["--force-limit", "nan"], "--force-limit"),
+    (["--force-limit", "inf"], "--force-limit"),
+    (["--set", "sample_time_s=1e-6"], "cycles"),
+])
+def test_every_argument_is_bounded_one_line_exit_2(tmp_path, capsys, args, named):
+    """E7: an argument out of its bounds is a one-line error naming it (exit 2), before the
+    drive is opened (no ArrayMemoryError, OverflowError or numpy message)."""
+    rc = main(["identify", DIRECT, "--out", str(tmp_path / "id"), *args])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert named in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "id").exists()
+
+
+def test_out_holding_an_identification_is_refused_without_force(tmp_path, capsys):
+    """E8: a second identification into one --out is refused (exit 2, the first kept), and
+    replaces it with --force; a file of the user's of another name is kept."""
+    out = tmp_path / "id"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine\n")
+    (out / "identify.yaml").write_text("robot: {mass_kg: 1.0}\n")
+    rc = main(["identify", DIRECT, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "identify.yaml" in err and "--force" in err, err
+    assert (out / "identify.yaml").read_text() == "robot: {mass_kg: 1.0}\n"
+    (out / "mass.png").write_bytes(b"old plot")
+    (out / "identify.yaml").unlink()
+    assert main(["identify", DIRECT, "--out", str(out)]) == 2  # a plot alone is one too
+    capsys.readouterr()
+    assert main(["identify", DIRECT, "--out", str(out), "--force"]) == 0
+    assert (out / "notes.txt").read_text() == "mine\n"
+    assert yaml.safe_load((out / "identify.yaml").read_text())["robot"]["mass_kg"] > 0
+    assert (out / "mass.png").read_bytes() != b"old plot"

@@ -16,7 +16,10 @@ import contextlib
 import itertools
 import multiprocessing as mp
 import os
+import select
 import signal
+import threading
+import time
 import urllib.parse
 import uuid
 from collections import deque
@@ -50,9 +53,36 @@ def _noop() -> None:
     return None
 
 
-def _ignore_sigint() -> None:
-    # Ctrl-C is the parent's: it stops dispatching, keeps the table and ends the workers
+def _worker_init(sweep_pid: int) -> None:
+    """A pool worker's set-up: Ctrl-C is the parent's (it stops dispatching, keeps the table
+    and ends the workers), and the worker ends when the sweep's process does, however it
+    ended (SIGKILL included: the worker holds the forkserver's and the resource tracker's
+    pipes, so those would live on with it)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_exit_with, args=(sweep_pid,), daemon=True,
+                     name="hil-sweep-parent-watch").start()
+
+
+def _exit_with(pid: int) -> None:
+    """Wait for process ``pid`` to end, then end this process at once."""
+    fd = None
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        os._exit(1)
+    except (AttributeError, OSError):  # no pidfd (not Linux, an old kernel): poll
+        pass
+    if fd is not None:
+        select.select([fd], [], [])  # readable once the process has ended
+        os._exit(1)
+    while True:
+        time.sleep(1.0)
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            os._exit(1)
+        except OSError:
+            pass
 
 
 def _chunker(tasks: Iterable, chunk) -> Callable[[], list]:
@@ -113,7 +143,7 @@ class ProcessPool:
     def _fresh(self) -> ProcessPoolExecutor:
         self._kill()
         self._pool = ProcessPoolExecutor(self.workers, mp_context=self._ctx,
-                                         initializer=_ignore_sigint)
+                                         initializer=_worker_init, initargs=(os.getpid(),))
         return self._pool
 
     def _kill(self) -> None:

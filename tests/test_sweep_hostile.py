@@ -1,16 +1,19 @@
-"""A sweep's journal (results.csv) under hostile damage, and the sweep CLI's bounds (issue 21):
-a damaged journal is refused in one line and never cut beyond its half-written last line; a
-foreign file is refused before anything is written to it."""
+"""hil sweep under hostile input (issue 21): a damaged journal (results.csv) is refused in one
+line and never cut beyond its half-written last line, a foreign file is refused before anything
+is written to it; a --scheduler that is not a dask scheduler is refused in bounded time; the
+command line's --set wins over the spec's set:; a killed sweep leaves no process behind."""
 from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import socket
 import subprocess
 import sys
 import textwrap
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -250,3 +253,66 @@ def test_command_line_set_below_a_specs_set_key_wins(tmp_path, capsys):
     runs = [json.loads(p.read_text()) for p in (tmp_path / "out" / "points").glob("*/run.json")]
     assert len(runs) == 4
     assert {r["config"]["link"]["round_trip"]["delay_s"] for r in runs} == {0.15}
+
+
+# -- a killed sweep leaves no process behind ------------------------------------------------
+
+def _children() -> dict[int, int]:
+    """pid -> parent pid of every process (a zombie counts as gone)."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            fields = stat.rpartition(")")[2].split()
+            if fields[0] != "Z":
+                out[int(d.name)] = int(fields[1])
+    return out
+
+
+def _descendants(pid: int) -> set[int]:
+    procs, found, todo = _children(), set(), [pid]
+    while todo:
+        p = todo.pop()
+        for child, parent in procs.items():
+            if parent == p and child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_sigkill_of_the_sweep_ends_its_workers_forkserver_and_tracker(tmp_path):
+    """After SIGKILL of hil sweep its forkserver, resource tracker and workers end (they lived
+    on: each worker holds the forkserver's and the tracker's pipes open)."""
+    many = TINY.replace("seed: [0, 1]", "seed: [" + ", ".join(map(str, range(40))) + "]")
+    proc = subprocess.Popen([*HIL, "sweep", str(spec_file(tmp_path, many)), "--out",
+                             str(tmp_path / "out"), "--workers", "2", "--quiet", "--no-plots"],
+                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    left: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        journal = tmp_path / "out" / "results.csv"
+        while time.monotonic() < deadline and proc.poll() is None and not (
+                journal.exists() and journal.read_bytes().count(b"\n") >= 2):
+            time.sleep(0.2)
+        assert proc.poll() is None, "the sweep ended before it could be killed"
+        family = _descendants(proc.pid)
+        assert len(family) >= 3  # tracker, forkserver, workers
+        proc.kill()
+        proc.wait(30)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            left = family & set(_children())
+            if not left:
+                break
+            time.sleep(0.5)
+        assert not left, f"still running 60 s after SIGKILL: {sorted(left)}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in left:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)

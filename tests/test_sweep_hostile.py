@@ -316,3 +316,52 @@ def test_sigkill_of_the_sweep_ends_its_workers_forkserver_and_tracker(tmp_path):
         for pid in left:
             with contextlib.suppress(OSError):
                 os.kill(pid, signal.SIGKILL)
+
+
+# -- nits: the journal gone, too many workers, a planted symlink, a silent plan --------------
+
+def test_resume_with_the_journal_gone_but_the_parquet_there_is_refused(tmp_path, capsys):
+    """results.csv deleted, results.parquet kept: refused with a word (it reran everything)."""
+    code, text = sweep_cli(capsys, tmp_path)
+    assert code == 0, text
+    (tmp_path / "out" / "results.csv").unlink()
+    parquet = (tmp_path / "out" / "results.parquet").read_bytes()
+    code, err = sweep_cli(capsys, tmp_path)
+    assert code == 2 and "results.csv" in err and "--fresh" in err, err
+    assert (tmp_path / "out" / "results.parquet").read_bytes() == parquet
+    code, text = sweep_cli(capsys, tmp_path, "--fresh")
+    assert code == 0 and "4 run" in text, text
+
+
+def test_more_workers_than_the_machine_can_use_are_refused(tmp_path, capsys):
+    from hil.sweep.engines import default_workers
+
+    code, err = sweep_cli(capsys, tmp_path, "--workers", str(4 * default_workers() + 1))
+    assert code == 2 and "--workers" in err and "cores" in err, err
+
+
+def test_a_symlinked_parquet_tmp_is_not_followed(tmp_path, capsys):
+    """results.parquet.tmp planted as a symlink to a file outside --out: the file is left
+    alone (it was written through the link)."""
+    outside = tmp_path / "victim.txt"
+    outside.write_text("precious\n")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "results.parquet.tmp").symlink_to(outside)
+    code, text = sweep_cli(capsys, tmp_path)
+    assert code == 0, text
+    assert outside.read_text() == "precious\n"
+    assert not (tmp_path / "out" / "results.parquet").is_symlink()
+
+
+def test_the_plan_phase_reports_progress(tmp_path, capsys):
+    """A long plan says on stderr how far it got (a 10^6-point sweep checked points for 20
+    minutes in silence); here every plan line is forced by a zero interval."""
+    import hil.sweep.runner as runner
+
+    spec = load_spec(spec_file(tmp_path))
+    bar = runner.Progress(spec.name, spec.n_points, 0, True)
+    bar.last = -1e9
+    runner.plan(spec, runner.check_axes(spec, ('clock="lockstep"',)), set(),
+                tmp_path / "plan", Inline(), progress=bar)
+    err = capsys.readouterr().err
+    assert f"checked {spec.n_points}/{spec.n_points} points" in err, err

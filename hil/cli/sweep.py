@@ -6,6 +6,8 @@ from pathlib import Path
 from hil.cli.common import BadInput, eprint
 
 SWEEPS_DIR = Path("runs") / "sweeps"
+#: --workers above this many per core is refused (the points are CPU-bound)
+MAX_WORKERS_PER_CORE = 4
 
 
 def register(sub) -> None:
@@ -15,8 +17,8 @@ def register(sub) -> None:
                    help="results directory (default runs/sweeps/NAME); a sweep already there "
                         "is resumed: its finished points are skipped")
     p.add_argument("--workers", type=int, metavar="N",
-                   help="local worker processes (default: the cores available; 0: run the "
-                        "points in this process, one after another)")
+                   help="local worker processes (default: the cores available, at most 4 "
+                        "per core; 0: run the points in this process, one after another)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="run on this dask.distributed scheduler instead of a local pool")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -32,13 +34,17 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from hil.config import ConfigError
-    from hil.sweep.engines import make_engine
+    from hil.sweep.engines import default_workers, make_engine
     from hil.sweep.runner import run_sweep
     from hil.sweep.spec import load_spec
     from hil.sweep.table import TableMismatch
 
     if args.workers is not None and args.workers < 0:
         raise BadInput(f"--workers must be >= 0, got {args.workers}")
+    cores = default_workers()
+    if args.workers is not None and args.workers > MAX_WORKERS_PER_CORE * cores:
+        raise BadInput(f"--workers {args.workers}: at most {MAX_WORKERS_PER_CORE} per core, "
+                       f"{MAX_WORKERS_PER_CORE * cores} on the {cores} cores this process may use")
     if args.scheduler and args.workers is not None:
         raise BadInput("--workers is for the local pool; a --scheduler brings its own workers")
     if args.scheduler and not args.scheduler.startswith(("tcp://", "tls://", "inproc://")):

@@ -181,6 +181,7 @@ class Progress:
         self.t0 = time.monotonic()
         self.last = 0.0
         self.done = self.errors = self.stopped = 0
+        self._plan_shown = False
 
     def update(self, outcome: str) -> None:
         self.done += 1
@@ -198,6 +199,19 @@ class Progress:
         return (f"sweep {self.name}: {self.done + self.skipped}/{self.total} done{skip}, "
                 f"{self.errors} failed, {self.stopped} safety stops, {rate:.2f} points/s, "
                 f"ETA {eta_txt}")
+
+    def planned(self, checked: int, final: bool = False) -> None:
+        """``checked/total points`` of the plan phase, at the same pace as :meth:`show`; the
+        final line only where one was shown before (a plan that takes a while)."""
+        if not self.enabled or (final and not self._plan_shown):
+            return
+        now = time.monotonic()
+        if not final and now - self.last < (0.5 if self.tty else 10.0):
+            return
+        self.last, self._plan_shown = now, True
+        text = f"sweep {self.name}: checked {checked}/{self.total} points"
+        sys.stderr.write("\r" + text + ("\n" if final else "") if self.tty else text + "\n")
+        sys.stderr.flush()
 
     def show(self, final: bool = False) -> None:
         if not self.enabled:
@@ -275,10 +289,11 @@ def _plan_lost(task: tuple, reason: str) -> tuple:
 
 
 def plan(spec: SweepSpec, base: dict, done: set[str], plan_path: Path,
-         engine) -> tuple[int, int, float, dict]:
+         engine, progress: Progress | None = None) -> tuple[int, int, float, dict]:
     """Resolve and check every point on ``engine`` (in tasks of equal size, beside a probe
     session of the base), writing the ones to run to ``plan_path``: (points to run,
-    points skipped, worker seconds spent, the probe's row).
+    points skipped, worker seconds spent, the probe's row); ``progress`` tells how many
+    points are checked.
 
     Raises :class:`ConfigError` for the lowest-numbered point that does not resolve (naming
     the spec line), saying how many others fail too; nothing has run then.
@@ -291,6 +306,7 @@ def plan(spec: SweepSpec, base: dict, done: set[str], plan_path: Path,
                                       for a in range(0, n, size)))
     first, failures, todo, skipped, busy, probe_row = None, 0, 0, 0, 0.0, {}
     seen: set[str] = set()
+    checked = 0
     stream = engine.run(plan_task, tasks, _plan_lost)
     with open(plan_path, "wb") as fh, contextlib.closing(stream):
         for result in stream:
@@ -299,6 +315,9 @@ def plan(spec: SweepSpec, base: dict, done: set[str], plan_path: Path,
                 probe_row = result[1]
                 continue
             _, entries, errors, _ = result
+            checked += len(entries) + len(errors)
+            if progress is not None:
+                progress.planned(checked)
             for err in errors:
                 failures += 1
                 if first is None or err[0] < first[0]:
@@ -313,6 +332,8 @@ def plan(spec: SweepSpec, base: dict, done: set[str], plan_path: Path,
                 seen.add(pid)
                 pickle.dump(entry, fh, protocol=pickle.HIGHEST_PROTOCOL)
                 todo += 1
+    if progress is not None:
+        progress.planned(checked, final=True)
     if first is not None:
         index, message, key, origin, labels = first
         more = f" (point {index}: {labels}" + (
@@ -381,14 +402,21 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
         for name in (CSV_NAME, PARQUET_NAME, SWEEP_JSON):
             if (out / name).exists():
                 (out / name).unlink()
+    if not (out / CSV_NAME).exists() and (out / PARQUET_NAME).exists():
+        raise TableMismatch(f"{out / CSV_NAME} is gone but {out / PARQUET_NAME} is there: a "
+                            f"resume reads the journal results.csv, and would run every point "
+                            f"again")
     header, done = read_journal(out / CSV_NAME)
     t_start_engine = time.perf_counter()
     engine.start()
     res.startup_s = time.perf_counter() - t_start_engine
     plan_path = out / PLAN_NAME
     t_plan = time.perf_counter()
+    planning = Progress(spec.name, res.total, 0, progress)
+    planning.last = time.monotonic()  # a line once the plan has taken a while
     try:
-        todo, res.skipped, plan_busy, probe_row = plan(spec, base, done, plan_path, engine)
+        todo, res.skipped, plan_busy, probe_row = plan(spec, base, done, plan_path, engine,
+                                                       planning)
     except BaseException:
         plan_path.unlink(missing_ok=True)
         raise

@@ -100,6 +100,7 @@ class ResultsTable:
         if fresh:
             self._csv_writer.writerow(self.names)
             self._csv.flush()
+        self._tmp.unlink(missing_ok=True)  # never written through: it may be a planted link
         self._writer = pq.ParquetWriter(self._tmp, self.schema())
         if not fresh:
             try:

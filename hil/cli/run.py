@@ -11,6 +11,8 @@ from hil.cli.common import BadInput, add_config_args, load, session_exit
 RECORDING_FILES = ("samples.csv", "diagnostics.csv", "samples.parquet", "diagnostics.parquet",
                    "run.json", "run.json.tmp")
 RUNS_DIR = Path("runs")
+#: what marks a sweep's results directory (hil.sweep), which a run never writes into
+SWEEP_FILES = ("sweep.json", "results.csv", "results.parquet")
 
 
 def register(sub) -> None:
@@ -52,6 +54,10 @@ def prepare_out(out: Path, force: bool) -> None:
     (with ``force``, the old recording's files are removed, nothing else)."""
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a directory")
+    sweep = [f for f in SWEEP_FILES if (out / f).exists()]
+    if sweep:  # --force or not: a recording would sit among a sweep's results
+        raise BadInput(f"--out {out}: is a sweep's results directory ({', '.join(sweep)}); "
+                       f"choose another directory")
     old = [f for f in RECORDING_FILES if (out / f).exists()]
     old += [p.name for p in out.glob("*.png")] if out.is_dir() else []
     if old and not force:

@@ -402,8 +402,9 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
         for name in (CSV_NAME, PARQUET_NAME, SWEEP_JSON):
             if (out / name).exists():
                 (out / name).unlink()
-    if not (out / CSV_NAME).exists() and (out / PARQUET_NAME).exists():
-        raise TableMismatch(f"{out / CSV_NAME} is gone but {out / PARQUET_NAME} is there: a "
+    csv_path = out / CSV_NAME
+    if (not csv_path.exists() or csv_path.stat().st_size == 0) and (out / PARQUET_NAME).exists():
+        raise TableMismatch(f"{csv_path} is gone or empty but {out / PARQUET_NAME} is there: a "
                             f"resume reads the journal results.csv, and would run every point "
                             f"again")
     header, done = read_journal(out / CSV_NAME)

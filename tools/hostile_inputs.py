@@ -13,11 +13,14 @@ files, non-UTF-8 and binary files, overwritten recordings, ...); the transport a
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -72,7 +75,7 @@ def attacks(tmp: Path) -> list[tuple[str, list[str], set[int], callable]]:
 
     ok = lambda: ""  # noqa: E731
     bad = {2}
-    return [
+    return [*_round3(tmp, victim, untouched), *[
         ("D3 reference outside the soft limits", [*run, "--set", "trajectory.amplitude_m=1e308"], bad, ok),
         ("D3 reference frequency 1e308", [*run, "--set", "trajectory.frequency_hz=1e308"], bad, ok),
         ("D4 name escaping runs/", ["run", SCENARIO, "--quiet", "--no-plots", "--set",
@@ -117,7 +120,150 @@ def attacks(tmp: Path) -> list[tuple[str, list[str], set[int], callable]]:
          lambda: "" if (rec / "samples.csv").exists() else "the first recording is gone"),
         ("D11 hil plot on a binary samples.csv", ["plot", str(_binary_recording(tmp))], {0, 2}, ok),
         ("D11 hil plot on a malformed run.json", ["plot", str(_bad_json_recording(tmp))], {0, 2}, ok),
+    ]]
+
+
+def _mute_listener(greeting: bytes = b"") -> int:
+    """A loopback port that accepts every connection and then says nothing (after
+    ``greeting``), served by a daemon thread for the rest of the script."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(16)
+    held = []
+
+    def serve() -> None:
+        while True:
+            conn, _ = srv.accept()
+            if greeting:
+                conn.sendall(greeting)
+            held.append(conn)
+
+    threading.Thread(target=serve, daemon=True).start()
+    return srv.getsockname()[1]
+
+
+def _round3(tmp: Path, victim: Path, untouched) -> list:
+    """The attacks of issue 21 (E1-E8, E10 and the nits): bus and port names, damaged sweep
+    journals, schedulers that are not, identify's arguments and --out, the sweep's --set."""
+    drives = ROOT / "configs/drives"
+    scen = (ROOT / "configs/scenarios/bilateral1-no-delay.yaml").read_text()
+    line = next(ln for ln in scen.splitlines() if ln.startswith("drives:"))
+
+    def pair(name: str, master: Path, slave_text: str) -> str:
+        (tmp / f"{name}-slave.yaml").write_text(slave_text)
+        (tmp / f"{name}.yaml").write_text(scen.replace(
+            line, f"drives: {{master: {master}, slave: {tmp / f'{name}-slave.yaml'}}}"))
+        return str(tmp / f"{name}.yaml")
+
+    hub = pair("hub-two-names", drives / "virtual-servo-hub-master.yaml",
+               f"include: {drives / 'virtual-servo-hub-slave.yaml'}\n"
+               "drive: {bus: {options: {host: localhost}}}\n")
+    tcp_port = next(ln.split("socket://127.0.0.1:")[1].split('"')[0] for ln in
+                    (drives / "virtual-servo-tcp-master.yaml").read_text().splitlines()
+                    if "socket://127.0.0.1:" in ln and not ln.lstrip().startswith("#"))
+    serial = pair("serial-two-names", drives / "virtual-servo-tcp-master.yaml",
+                  f"include: {drives / 'virtual-servo-tcp-slave.yaml'}\n"
+                  f"drive: {{port: 'socket://localhost:{tcp_port}'}}\n")
+    spec = tmp / "sweep.yaml"
+    spec.write_text("name: hostile\nbase: thesis4-cdob\nset: {duration_s: 0.2}\n"
+                    "grid: {seed: [0]}\n")
+    sweep = ["sweep", str(spec), "--workers", "0", "--quiet", "--no-plots"]
+
+    def out_with(name: str, files: dict) -> str:
+        d = tmp / name
+        d.mkdir(exist_ok=True)
+        for f, data in files.items():
+            (d / f).write_bytes(data)
+        return str(d)
+
+    header = b"point,point_id,key\n0,abc,k\n"
+    foreign = b"name,value\nalice,1\nbob,2"
+    sweeps = {
+        "e2": out_with("sweep-e2", {"results.csv": header + bytes(range(128, 256)) + b"\n"}),
+        "e3a": out_with("sweep-e3a", {"results.csv": foreign}),
+        "e3b": out_with("sweep-e3b", {"results.csv": header + bytes(1_100_000)}),
+        "e3c": out_with("sweep-e3c", {"results.csv": bytes(4096)}),
+        "parquet": out_with("sweep-parquet", {"results.parquet": b"PAR1"}),
+    }
+    link_out = tmp / "sweep-link"
+    link_out.mkdir(exist_ok=True)
+    (link_out / "results.parquet.tmp").symlink_to(victim)
+    sweep_dir = out_with("a-sweep", {"sweep.json": b"{}\n"})
+    ident = ["identify", str(drives / "direct-thesis-motor.yaml")]
+    id_out = tmp / "ident"
+    e10 = tmp / "sweep-e10"
+
+    def same(d: str, data: bytes):
+        return lambda: "" if (Path(d) / "results.csv").read_bytes() == data \
+            else f"{d}/results.csv was changed"
+
+    def e10_duration() -> str:
+        runs = [json.loads(p.read_text()) for p in e10.glob("points/*/run.json")]
+        got = {r["config"]["duration_s"] for r in runs}
+        return "" if got == {0.3} else f"ran with duration_s {sorted(got)}, not 0.3"
+
+    def id_kept() -> str:
+        return "" if (id_out / "identify.yaml").exists() and \
+            (id_out / "identify.yaml").read_bytes() == _first_identification[0] \
+            else "the first identification was overwritten"
+
+    def id_first() -> str:
+        _first_identification[:] = [(id_out / "identify.yaml").read_bytes()]
+        return ""
+
+    ok = lambda: ""  # noqa: E731
+    bad = {2}
+    mute = _mute_listener()
+    hubby = _mute_listener(b"< hi >")
+    return [
+        ("E1 one hub named 127.0.0.1 and localhost", ["check", hub], bad, ok),
+        ("E1 one serial socket named two ways", ["check", serial], bad, ok),
+        ("E2 non-UTF-8 bytes in a sweep journal", [*sweep, "--out", sweeps["e2"]], bad,
+         same(sweeps["e2"], header + bytes(range(128, 256)) + b"\n")),
+        ("E3 foreign results.csv, no final newline", [*sweep, "--out", sweeps["e3a"]], bad,
+         same(sweeps["e3a"], foreign)),
+        ("E3 1.1 MiB of NUL after the last row", [*sweep, "--out", sweeps["e3b"]], bad,
+         same(sweeps["e3b"], header)),
+        ("E3 an all-NUL results.csv", [*sweep, "--out", sweeps["e3c"]], bad,
+         same(sweeps["e3c"], bytes(4096))),
+        ("E4 --scheduler tcp://127.0.0.1:abc", [*sweep[:2], "--scheduler", "tcp://127.0.0.1:abc",
+                                                "--out", str(tmp / "s-e4a")], bad, ok),
+        ("E4 --scheduler inproc://x", [*sweep[:2], "--scheduler", "inproc://x",
+                                       "--out", str(tmp / "s-e4b")], bad, ok),
+        ("E5 --scheduler at a mute socket", [*sweep[:2], "--scheduler", f"tcp://127.0.0.1:{mute}",
+                                             "--out", str(tmp / "s-e5a")], bad, ok),
+        ("E5 --scheduler at a hub-like greeter", [*sweep[:2], "--scheduler",
+                                                  f"tcp://127.0.0.1:{hubby}",
+                                                  "--out", str(tmp / "s-e5b")], bad, ok),
+        ("E7 identify --excitation-time 1e9", [*ident, "--excitation-time", "1e9",
+                                               "--out", str(tmp / "i1")], bad, ok),
+        ("E7 identify --excitation-time inf", [*ident, "--excitation-time", "inf",
+                                               "--out", str(tmp / "i2")], bad, ok),
+        ("E7 identify --speeds 1e308", [*ident, "--speeds", "1e308", "--out", str(tmp / "i3")],
+         bad, ok),
+        ("E7 identify --stroke 1e-300", [*ident, "--stroke", "1e-300", "--out", str(tmp / "i4")],
+         bad, ok),
+        ("E7 identify --center nan", [*ident, "--center", "nan", "--out", str(tmp / "i5")],
+         bad, ok),
+        ("E8 first identification into --out", [*ident, "--out", str(id_out)], {0}, id_first),
+        ("E8 second identification, same --out", [*ident, "--out", str(id_out)], bad, id_kept),
+        ("E10 sweep --set over the spec's set:", [*sweep, "--record", "--set", "duration_s=0.3",
+                                                   "--out", str(e10)], {0}, e10_duration),
+        ("sweep: results.csv gone, parquet there", [*sweep, "--out", sweeps["parquet"]], bad, ok),
+        ("sweep --workers 1000", [*sweep[:2], "--workers", "1000", "--out", str(tmp / "s-w")],
+         bad, ok),
+        ("sweep: symlinked results.parquet.tmp", [*sweep, "--out", str(link_out)], {0},
+         untouched),
+        ("run --out into a sweep's directory", ["run", SCENARIO, "--quiet", "--no-plots", "--set",
+                                                "duration_s=0.3", "--out", sweep_dir, "--force"],
+         bad, lambda: "a recording was written" if (Path(sweep_dir) / "samples.csv").exists()
+         else ""),
+        ("probe on a bilateral scenario", ["probe", "bilateral1-no-delay-canopen"], bad, ok),
     ]
+
+
+#: the first identification's identify.yaml (E8: the second must leave it)
+_first_identification: list = []
 
 
 def _binary_recording(tmp: Path) -> Path:

@@ -64,7 +64,7 @@ def attacks(tmp: Path) -> list[tuple[str, list[str], set[int], callable]]:
     run = ["run", SCENARIO, "--quiet", "--no-plots", "--set", "duration_s=0.3"]
 
     def untouched() -> str:
-        return "" if victim.read_text() == "precious\n" else f"{victim} was modified"
+        return "" if victim.read_bytes() == b"precious\n" else f"{victim} was modified"
 
     def nothing_outside() -> str:
         return f"{outside}* was written" if list(tmp.glob("elsewhere*")) else ""

@@ -365,3 +365,11 @@ def test_the_plan_phase_reports_progress(tmp_path, capsys):
                 tmp_path / "plan", Inline(), progress=bar)
     err = capsys.readouterr().err
     assert f"checked {spec.n_points}/{spec.n_points} points" in err, err
+
+
+def test_a_blank_line_in_the_journal_is_skipped(tmp_path, journal):
+    p = tmp_path / "results.csv"
+    lines = journal.splitlines(keepends=True)
+    p.write_bytes(b"".join(lines[:2]) + b"\n" + b"".join(lines[2:]))
+    header, done = read_journal(p)
+    assert len(done) == len(lines) - 1

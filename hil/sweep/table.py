@@ -191,6 +191,8 @@ def read_journal(path: str | os.PathLike, id_column: str = "point_id") -> tuple:
         i = header.index(id_column)
         done = set()
         for row in reader:
+            if not row:  # a blank line (the Parquet copy skips it too)
+                continue
             if len(row) != len(header):
                 raise TableMismatch(f"{path} line {reader.line_num}: {len(row)} fields, the "
                                     f"header has {len(header)}: a damaged journal")

@@ -37,3 +37,16 @@ def test_probe_on_a_bilateral_scenario_names_its_drive_files(capsys):
     assert code == 2, err
     assert "bilateral" in err and "hil probe" in err and "unknown key" not in err, err
     assert err.count(".yaml") >= 2 and len(err.strip().splitlines()) == 1, err
+
+
+def test_identify_on_a_bilateral_scenario_names_its_drive_files(capsys, tmp_path):
+    code, _, err = cli(capsys, "identify", "bilateral1-no-delay", "--out", str(tmp_path / "i"))
+    assert code == 2 and "bilateral" in err and "hil identify" in err, err
+    assert "unknown key" not in err and not (tmp_path / "i").exists()
+
+
+@pytest.mark.parametrize("verb", ["probe", "identify"])
+@pytest.mark.parametrize("what", ["", "nosuch-scenario", "."])
+def test_probe_and_identify_on_no_file_still_say_so(capsys, verb, what):
+    code, _, err = cli(capsys, verb, what)
+    assert code == 2 and "bilateral" not in err, err

@@ -259,6 +259,8 @@ def _round3(tmp: Path, victim: Path, untouched) -> list:
          bad, lambda: "a recording was written" if (Path(sweep_dir) / "samples.csv").exists()
          else ""),
         ("probe on a bilateral scenario", ["probe", "bilateral1-no-delay-canopen"], bad, ok),
+        ("identify on a bilateral scenario", ["identify", "bilateral1-no-delay", "--out",
+                                              str(tmp / "i-bilateral")], bad, ok),
     ]
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -51,3 +52,26 @@ def session_exit(verb: str, outcome: str, stop_reason: str, exit_code: int) -> i
 
 def eprint(*a: object) -> None:
     print(*a, file=sys.stderr)
+
+
+def refuse_bilateral(config: str, verb: str) -> None:
+    """BadInput for a bilateral scenario given to a verb that takes one drive (``hil probe``,
+    ``hil identify``): it names two drive files, to give one at a time."""
+    from hil.bilateral import is_bilateral
+    from hil.config import ConfigError, _read_with_includes
+
+    try:
+        path = Path(resolve(config))
+        data = _read_with_includes(path)
+    except (OSError, ValueError, ConfigError):
+        return  # load() says what is wrong with it
+    if not is_bilateral(data):
+        return
+    drives = data.get("drives")
+    if not isinstance(drives, dict):
+        drives = {}
+    files = [os.path.normpath(f if os.path.isabs(f) else path.parent / f)
+             for f in (drives.get("master"), drives.get("slave")) if isinstance(f, str)]
+    hint = ("; give one drive file at a time: " + ", ".join(f"hil {verb} {f}" for f in files)
+            if files else "; give one of its drive files (drives.master, drives.slave) at a time")
+    raise BadInput(f"{path} is a bilateral scenario (two drives){hint}")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hil.cli.common import EXIT_OK, EXIT_SAFETY, BadInput, add_config_args, load
+from hil.cli.common import EXIT_OK, EXIT_SAFETY, BadInput, add_config_args, load, refuse_bilateral
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -68,6 +68,7 @@ def run(args) -> int:
     from hil.identify import IdentifyOptions, check_options, run_identification, write_outputs
     from hil.session import open_drive
 
+    refuse_bilateral(args.config, "identify")
     cfg = load(args)
     for name in ("force_limit", "stroke", "excitation", "excitation_time"):
         if not getattr(args, name) > 0:

@@ -5,10 +5,7 @@ a drive that does not answer is one), 2 a bad config.
 """
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
-from hil.cli.common import EXIT_OK, EXIT_SAFETY, BadInput, add_config_args, load
+from hil.cli.common import EXIT_OK, EXIT_SAFETY, add_config_args, load, refuse_bilateral
 
 
 def register(sub) -> None:
@@ -19,7 +16,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    _refuse_bilateral(args.config)
+    refuse_bilateral(args.config, "probe")
     cfg = load(args)
     if cfg.drive.kind == "direct":
         print("probe: drive.kind is direct (the plant in this process): nothing to probe")
@@ -34,25 +31,3 @@ def run(args) -> int:
     print(rep.text())
     return EXIT_OK if rep.runnable else EXIT_SAFETY
 
-
-def _refuse_bilateral(config: str) -> None:
-    """A bilateral scenario names two drive files: say which to probe, one at a time."""
-    from hil.bilateral import is_bilateral
-    from hil.config import ConfigError, _read_with_includes
-    from hil.scenarios import resolve
-
-    try:
-        path = Path(resolve(config))
-        data = _read_with_includes(path)
-    except (FileNotFoundError, ConfigError):
-        return  # load() says what is wrong with it
-    if not is_bilateral(data):
-        return
-    drives = data.get("drives")
-    if not isinstance(drives, dict):
-        drives = {}
-    files = [os.path.normpath(f if os.path.isabs(f) else path.parent / f)
-             for f in (drives.get("master"), drives.get("slave")) if isinstance(f, str)]
-    hint = ("; probe each drive file: " + ", ".join(f"hil probe {f}" for f in files)
-            if files else "; probe each of its drive files (drives.master, drives.slave)")
-    raise BadInput(f"{path} is a bilateral scenario (two drives){hint}")

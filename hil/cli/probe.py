@@ -5,7 +5,7 @@ a drive that does not answer is one), 2 a bad config.
 """
 from __future__ import annotations
 
-from hil.cli.common import EXIT_OK, EXIT_SAFETY, add_config_args, load
+from hil.cli.common import EXIT_OK, EXIT_SAFETY, add_config_args, load, refuse_bilateral
 
 
 def register(sub) -> None:
@@ -16,6 +16,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    refuse_bilateral(args.config, "probe")
     cfg = load(args)
     if cfg.drive.kind == "direct":
         print("probe: drive.kind is direct (the plant in this process): nothing to probe")
@@ -29,3 +30,4 @@ def run(args) -> int:
     rep = probe(drive, pdo_mode=getattr(cfg.drive, "pdo", "keep"))
     print(rep.text())
     return EXIT_OK if rep.runnable else EXIT_SAFETY
+

@@ -12,10 +12,15 @@ goes on.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import multiprocessing as mp
 import os
+import select
 import signal
+import threading
+import time
+import urllib.parse
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -48,9 +53,36 @@ def _noop() -> None:
     return None
 
 
-def _ignore_sigint() -> None:
-    # Ctrl-C is the parent's: it stops dispatching, keeps the table and ends the workers
+def _worker_init(sweep_pid: int) -> None:
+    """A pool worker's set-up: Ctrl-C is the parent's (it stops dispatching, keeps the table
+    and ends the workers), and the worker ends when the sweep's process does, however it
+    ended (SIGKILL included: the worker holds the forkserver's and the resource tracker's
+    pipes, so those would live on with it)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_exit_with, args=(sweep_pid,), daemon=True,
+                     name="hil-sweep-parent-watch").start()
+
+
+def _exit_with(pid: int) -> None:
+    """Wait for process ``pid`` to end, then end this process at once."""
+    fd = None
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        os._exit(1)
+    except (AttributeError, OSError):  # no pidfd (not Linux, an old kernel): poll
+        pass
+    if fd is not None:
+        select.select([fd], [], [])  # readable once the process has ended
+        os._exit(1)
+    while True:
+        time.sleep(1.0)
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            os._exit(1)
+        except OSError:
+            pass
 
 
 def _chunker(tasks: Iterable, chunk) -> Callable[[], list]:
@@ -112,7 +144,7 @@ class ProcessPool:
     def _fresh(self) -> ProcessPoolExecutor:
         self._kill()
         self._pool = ProcessPoolExecutor(self.workers, mp_context=self._ctx,
-                                         initializer=_ignore_sigint)
+                                         initializer=_worker_init, initargs=(os.getpid(),))
         return self._pool
 
     def _kill(self) -> None:
@@ -225,8 +257,16 @@ class DaskCluster:
             raise RuntimeError("--scheduler needs dask.distributed: "
                                "pip install 'smith-hil[sweep]'") from None
         self.address = address
+        _check_address(address)
+        if address.startswith("tcp://"):
+            _probe(address, timeout_s)
         self.client = Client(address, timeout=f"{timeout_s}s", set_as_default=False)
-        self.client.wait_for_workers(1, timeout=timeout_s)
+        try:
+            self.client.wait_for_workers(1, timeout=timeout_s)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                self.client.close(timeout=timeout_s)
+            raise
         self.workers = max(1, sum(self.client.nthreads().values()))
         self.inflight = int(inflight or INFLIGHT_PER_WORKER * self.workers)
         self._tag = uuid.uuid4().hex[:8]
@@ -280,6 +320,51 @@ class DaskCluster:
 
     def close(self) -> None:
         self.client.close()
+
+
+def _check_address(address: str) -> None:
+    """``tcp://HOST:PORT`` or ``tls://HOST:PORT`` with a port in 1-65535, else ValueError (a
+    scheduler of another process cannot be ``inproc://``)."""
+    url = urllib.parse.urlsplit(address)
+    if url.scheme not in ("tcp", "tls"):
+        raise ValueError(f"a scheduler of another process is tcp://HOST:PORT or "
+                         f"tls://HOST:PORT, not {url.scheme}://")
+    try:
+        port = url.port
+    except ValueError:
+        port = None
+    if not url.hostname or port is None or not 0 < port < 65536:
+        raise ValueError("expected tcp://HOST:PORT with a port number in 1-65535")
+
+
+def _probe(address: str, timeout_s: float) -> None:
+    """Ask ``address`` for its identity over dask's protocol, all within ``timeout_s``: a
+    service that accepts but does not answer as a scheduler is refused (TimeoutError,
+    RuntimeError) before a Client is made, so none is left half-made."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def identity():
+        comm = await connect(address, timeout=timeout_s)
+        try:
+            await comm.write({"op": "identity"})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    try:
+        reply = asyncio.run(asyncio.wait_for(identity(), timeout_s))
+    except TimeoutError:
+        raise TimeoutError(f"no dask scheduler answered within {timeout_s:g} s (the port "
+                           f"accepts connections but does not speak dask's protocol)") from None
+    except OSError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - whatever a foreign protocol makes dask raise
+        raise RuntimeError(f"not a dask scheduler ({type(exc).__name__})") from None
+    kind = reply.get("type") if isinstance(reply, dict) else None
+    if kind != "Scheduler":
+        raise RuntimeError(f"not a dask scheduler (it says it is {kind!r})")
 
 
 def make_engine(workers: int | None = None, scheduler: str | None = None):

@@ -21,9 +21,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hil.config import ConfigError
+from hil.config import ConfigError, parse_override
 from hil.sweep import point as pointmod
-from hil.sweep.spec import SweepSpec, blame, check_axes, resolve
+from hil.sweep.spec import SweepSpec, _plain, blame, check_axes, resolve
 from hil.sweep.table import (
     CSV_NAME,
     PARQUET_NAME,
@@ -191,6 +191,7 @@ class Progress:
         self.t0 = time.monotonic()
         self.last = 0.0
         self.done = self.errors = self.stopped = 0
+        self._plan_shown = False
 
     def update(self, outcome: str) -> None:
         self.done += 1
@@ -208,6 +209,19 @@ class Progress:
         return (f"sweep {self.name}: {self.done + self.skipped}/{self.total} done{skip}, "
                 f"{self.errors} failed, {self.stopped} safety stops, {rate:.2f} points/s, "
                 f"ETA {eta_txt}")
+
+    def planned(self, checked: int, final: bool = False) -> None:
+        """``checked/total points`` of the plan phase, at the same pace as :meth:`show`; the
+        final line only where one was shown before (a plan that takes a while)."""
+        if not self.enabled or (final and not self._plan_shown):
+            return
+        now = time.monotonic()
+        if not final and now - self.last < (0.5 if self.tty else 10.0):
+            return
+        self.last, self._plan_shown = now, True
+        text = f"sweep {self.name}: checked {checked}/{self.total} points"
+        sys.stderr.write("\r" + text + ("\n" if final else "") if self.tty else text + "\n")
+        sys.stderr.flush()
 
     def show(self, final: bool = False) -> None:
         if not self.enabled:
@@ -298,10 +312,11 @@ def _plan_lost(task: tuple, reason: str) -> tuple:
 
 
 def plan(spec: SweepSpec, base: dict, done: set[str], plan_path: Path,
-         engine) -> tuple[int, int, float, dict]:
+         engine, progress: Progress | None = None) -> tuple[int, int, float, dict]:
     """Resolve and check every point on ``engine`` (in tasks of equal size, beside a probe
     session of the base), writing the ones to run to ``plan_path``: (points to run,
-    points skipped, worker seconds spent, the probe's row).
+    points skipped, worker seconds spent, the probe's row); ``progress`` tells how many
+    points are checked.
 
     Raises :class:`ConfigError` for the lowest-numbered point that does not resolve (naming
     the spec line), saying how many others fail too; nothing has run then.
@@ -314,6 +329,7 @@ def plan(spec: SweepSpec, base: dict, done: set[str], plan_path: Path,
                                       for a in range(0, n, size)))
     first, failures, todo, skipped, busy, probe_row = None, 0, 0, 0, 0.0, {}
     seen: set[str] = set()
+    checked = 0
     stream = engine.run(plan_task, tasks, _plan_lost)
     with open(plan_path, "wb") as fh, contextlib.closing(stream):
         for result in stream:
@@ -322,6 +338,9 @@ def plan(spec: SweepSpec, base: dict, done: set[str], plan_path: Path,
                 probe_row = result[1]
                 continue
             _, entries, errors, _ = result
+            checked += len(entries) + len(errors)
+            if progress is not None:
+                progress.planned(checked)
             for err in errors:
                 failures += 1
                 if first is None or err[0] < first[0]:
@@ -336,6 +355,8 @@ def plan(spec: SweepSpec, base: dict, done: set[str], plan_path: Path,
                 seen.add(pid)
                 pickle.dump(entry, fh, protocol=pickle.HIGHEST_PROTOCOL)
                 todo += 1
+    if progress is not None:
+        progress.planned(checked, final=True)
     if first is not None:
         index, message, key, origin, labels = first
         more = f" (point {index}: {labels}" + (
@@ -363,6 +384,21 @@ def _lost(task: tuple, reason: str) -> tuple:
     return index, key, {"outcome": "error", "error": reason}
 
 
+def _command_line_last(spec: SweepSpec, extra: tuple[str, ...]) -> SweepSpec:
+    """``spec`` with the command-line overrides that touch a key of its ``set:`` (the same
+    key, one above or below it) appended to ``set:``: the command line comes after ``set:``
+    (docs/sweeps.md). The base has every command-line override already."""
+    keys = [k for k, _ in spec.set_overrides]
+    more = []
+    for text in extra:
+        parts, value = parse_override(text)
+        key = ".".join(parts)
+        if any(key == k or key.startswith(k + ".") or k.startswith(key + ".") for k in keys):
+            more.append((key, _plain(value)))
+    return dataclasses.replace(spec, set_overrides=spec.set_overrides + tuple(more)) \
+        if more else spec
+
+
 def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
               extra: tuple[str, ...] = (), record: bool = False, fresh: bool = False,
               progress: bool = True, plots: bool = True) -> SweepResult:
@@ -380,6 +416,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
     extra = tuple(extra) + ('clock="lockstep"',)
     res = SweepResult(out, total=spec.n_points)
     base = check_axes(spec, extra)
+    spec = _command_line_last(spec, extra)
     if "drive" in base and base["drive"]["kind"] != "direct":
         raise ConfigError(f"a sweep runs on the direct backend; the base uses "
                           f"{base['drive']['kind']!r}", "drive.kind", Origin(spec.base))
@@ -388,14 +425,22 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
         for name in (CSV_NAME, PARQUET_NAME, SWEEP_JSON):
             if (out / name).exists():
                 (out / name).unlink()
+    csv_path = out / CSV_NAME
+    if (not csv_path.exists() or csv_path.stat().st_size == 0) and (out / PARQUET_NAME).exists():
+        raise TableMismatch(f"{csv_path} is gone or empty but {out / PARQUET_NAME} is there: a "
+                            f"resume reads the journal results.csv, and would run every point "
+                            f"again")
     header, done = read_journal(out / CSV_NAME)
     t_start_engine = time.perf_counter()
     engine.start()
     res.startup_s = time.perf_counter() - t_start_engine
     plan_path = out / PLAN_NAME
     t_plan = time.perf_counter()
+    planning = Progress(spec.name, res.total, 0, progress)
+    planning.last = time.monotonic()  # a line once the plan has taken a while
     try:
-        todo, res.skipped, plan_busy, probe_row = plan(spec, base, done, plan_path, engine)
+        todo, res.skipped, plan_busy, probe_row = plan(spec, base, done, plan_path, engine,
+                                                       planning)
     except BaseException:
         plan_path.unlink(missing_ok=True)
         raise
@@ -416,9 +461,14 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, engine, *,
             "columns": [n for n, _ in columns], "status": "running",
             "points": {"total": res.total, "to_run": todo, "skipped": res.skipped},
             "timing": {"started_unix": t_start}, "earlier_runs": history}
-    _write_json(out / SWEEP_JSON, info)
+    try:
+        table.open()  # before sweep.json: a journal its Parquet copy refuses changes nothing
+        _write_json(out / SWEEP_JSON, info)
+    except BaseException:
+        table.close()
+        plan_path.unlink(missing_ok=True)
+        raise
     bar = Progress(spec.name, res.total, res.skipped, progress)
-    table.open()
     t_run = time.perf_counter()
     record_root = out / "points" if record else None
     results = None

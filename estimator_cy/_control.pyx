@@ -114,6 +114,14 @@ cdef class RobotSide:
         self.measure(x)
         return self.actuate(u_d, force_limit)
 
+    def py_measure(self, double x):
+        """Python entry (the robot node): measure the sampled position x [m]."""
+        self.measure(x)
+
+    def py_actuate(self, double u_d, double force_limit=1e12):
+        """Python entry (the robot node): the force [N] to apply for command u_d [N]."""
+        return self.actuate(u_d, force_limit)
+
 
 cdef inline void _model_step(MasterSide m, double up, double ts) noexcept nogil:
     """One period of the nominal model 1/(Mn s^2) under a zero-order hold of ``up``, pushed

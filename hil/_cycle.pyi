@@ -181,6 +181,14 @@ class LoopCore:
         """x_ref, v_ref, forward and backward delay of cycle k while it is in the table."""
     def cycle(self, x: float, f_ext_true: float, fresh: bool, lateness_s: float) -> float:
         """One cycle for sampled position x [m]; returns the force [N] for the next period."""
+    def fill(self, k: int) -> None:
+        """Make sure cycle k is in the input table."""
+    def remote_cycle(self, new: bool, fb_x: float, fb_v: float, fb_fext: float,
+                     echo_seq: float, rtt_s: float, f_applied: float, f_dis: float,
+                     f_ext_true: float, fresh: bool, lateness_s: float) -> float:
+        """The master node's cycle over a real link; returns the command u [N]."""
+    @property
+    def remote_rtt(self) -> float: ...
     def run_block(self, plant, k_stop: int, latched: float, first: bool,
                   force_limit: float) -> tuple[float, float]:
         """Lockstep cycles against the plant kernel until k_stop or a stop: (last force [N],

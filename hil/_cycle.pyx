@@ -290,6 +290,8 @@ cdef class LoopCore:
     cdef readonly int64_t applied_seq, echo_seq
     cdef readonly Py_ssize_t echo_age
     cdef double fb_x, fb_v, fb_fext
+    # the master node's: the round trip [s] of the newest feedback when it was delivered
+    cdef readonly double remote_rtt
 
     def __init__(self, RobotSide robot, MasterSide master, DelayShaper shaper,
                  DelayLine forward, DelayLine backward, estimator, source,
@@ -361,6 +363,7 @@ cdef class LoopCore:
         self.fb_x = NAN
         self.fb_v = 0.0
         self.fb_fext = 0.0
+        self.remote_rtt = NAN
         self.x_init = params.x_init_m
         # Correlation estimates wait accept_delay cycles before they reach the shaper, and are
         # discarded if contact shows up meanwhile: contact corrupts the window before the
@@ -393,6 +396,11 @@ cdef class LoopCore:
                 self.inputs[:k1 - k0 - m, :] = blk[m:, :]
             self.filled = k1
         return 0
+
+    def fill(self, Py_ssize_t k):
+        """Make sure cycle k (< n) is in the input table (refilled a block at a time)."""
+        if k >= self.filled:
+            self._refill(k)
 
     def input_row(self, Py_ssize_t k):
         """(x_ref [m], v_ref [m/s], forward delay [s], backward delay [s]) of cycle k, while it
@@ -432,6 +440,27 @@ cdef class LoopCore:
         cv.v_fb = self.fb_v
         if self.echo_seq >= 0:
             cv.rtt_echo = (cv.k - self.echo_seq - 1) * self.ts
+
+    cdef void _receive_remote(self, CycleVars* cv, bint new, double x, double v, double fext,
+                              double echo_seq, double rtt_s) noexcept nogil:
+        """The master node's measure stage: the robot's newest feedback as the transport (and
+        the impairment on top) delivered it, with its measured round trip rtt_s [s] (grown by
+        one period for every cycle without a newer one, as the in-process echo does)."""
+        if new:
+            self.fb_x = x
+            self.fb_v = v
+            self.fb_fext = fext
+            self.echo_seq = <int64_t>echo_seq
+            self.applied_seq = self.echo_seq
+            self.remote_rtt = rtt_s
+            if self.echo_seq >= 0:
+                self.echo_age = 0
+        else:
+            self.echo_age += 1
+        cv.x_fb = self.fb_x if isfinite(self.fb_x) else self.x_init
+        cv.v_fb = self.fb_v
+        if self.echo_seq >= 0 and isfinite(self.remote_rtt):
+            cv.rtt_echo = self.remote_rtt + self.echo_age * self.ts
 
     cdef int _estimator_step(self, CycleVars* cv) except -1 nogil:
         """One estimator sample: rtt_corr [s], r and the gate reason into cv."""
@@ -664,6 +693,50 @@ cdef class LoopCore:
         if self.k >= self.filled:
             self._refill(self.k)
         return self._run_cycle(x, f_ext_true, fresh, lateness_s)
+
+    def remote_cycle(self, bint new, double fb_x, double fb_v, double fb_fext, double echo_seq,
+                     double rtt_s, double f_applied, double f_dis, double f_ext_true,
+                     bint fresh, double lateness_s):
+        """The master node's cycle ``self.k`` over a real link: the robot's newest feedback
+        (``new``: delivered this cycle; x [m], v [m/s], f_ext_est [N], the sequence of the
+        command it echoes and the round trip rtt_s [s] measured from that echo), then the
+        gate, shape, master, safety and record stages of :meth:`cycle`. The robot-side columns
+        (x, v, f_applied, f_dis, f_ext_est, f_ext) record the robot's values as received.
+        Returns the master's command u [N] (the robot applies it; 0 after a stop)."""
+        cdef CycleVars cv
+        if self.k >= self.n:
+            raise IndexError("cycle beyond the configured duration")
+        if self.k >= self.filled:
+            self._refill(self.k)
+        cv.k = self.k
+        cv.t = cv.k * self.ts
+        cv.ii = cv.k & self.mask
+        cv.row = cv.k % self.rec.shape[0]
+        cv.f_ext_true = f_ext_true
+        cv.fresh = fresh
+        cv.lateness_s = lateness_s
+        cv.x_ref = self.inputs[cv.ii, I_XREF]
+        cv.v_ref = self.inputs[cv.ii, I_VREF]
+        cv.rtt_echo = NAN
+        cv.rtt_corr = NAN
+        cv.r = NAN
+        cv.reason = <double>R_OFF
+        self._receive_remote(&cv, new, fb_x, fb_v, fb_fext, echo_seq, rtt_s)
+        cv.x = self.fb_x if isfinite(self.fb_x) else self.x_init
+        if new:
+            self.robot.v = fb_v
+            self.robot.f_ext_est = fb_fext
+            self.robot.f_dis = f_dis
+            self.robot.f_prev = f_applied
+        cv.f = self.robot.f_prev
+        self._gate(&cv)
+        self._shape(&cv)
+        self.master.step(cv.x_fb, cv.v_fb, cv.x_ref, cv.v_ref, cv.delay)
+        self._safety(&cv)
+        cv.f = self.robot.f_prev
+        self._record(&cv)
+        self.k = cv.k + 1
+        return 0.0 if self.stopped else self.master.u
 
     cdef int _plant_cycles(self, Plant plant, Py_ssize_t end, double* latched, bint* first,
                            double force_limit, double* f) except -1 nogil:

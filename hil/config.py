@@ -150,6 +150,16 @@ class LinkConfig:
     loss_probability: float = num(0.0, 0.0, 1.0, hi_open=True)
     max_delay_s: float = num(1.0, 0.0, MAX_SPAN_S, lo_open=True, unit="s",
                              doc="one-way buffer capacity")
+    #: emulated: the two delay lines inside the cycle (lockstep); udp: a robot node
+    #: (``hil robot``) at ``robot``, the delays above emulated on top at each receiver
+    transport: Literal["emulated", "udp"] = "emulated"
+    robot: str = field(default="", metadata={"doc": "udp: the robot node, udp://HOST:PORT"})
+    bind: str = field(default="udp://127.0.0.1:0",
+                      metadata={"doc": "udp: this node's address (port 0: any)"})
+    key_file: str = field(default="", metadata={"doc": "udp: pre-shared key (needed off "
+                                                       "loopback)"})
+    handshake_timeout_s: float = num(5.0, 0.0, 600.0, lo_open=True, unit="s",
+                                     doc="udp: wait for the robot node's answer")
 
 
 @dataclass(frozen=True)
@@ -710,6 +720,7 @@ def validate(cfg: RunConfig, origin_of=lambda key: None) -> None:
         fail(blame("link.jitter_s", "link.max_delay_s"),
              f"one-way delay {one_way_max:.4g} s + 4 x jitter_s = "
              f"{one_way_max + 4.0 * link.jitter_s:.4g} s, above max_delay_s = {link.max_delay_s} s")
+    _check_transport(cfg, fail)
     est = cfg.estimator
     if est.max_lag_s <= est.min_lag_s:
         fail(blame("estimator.max_lag_s", "estimator.min_lag_s"),
@@ -734,6 +745,32 @@ def validate(cfg: RunConfig, origin_of=lambda key: None) -> None:
     _check_reference(cfg, t_end, fail, blame)
     _check_drive(cfg, fail, blame)
     _check_memory(cfg, fail, blame)
+
+
+def _check_transport(cfg: RunConfig, fail) -> None:
+    """A real link: a robot address, the wall clock, a key off loopback."""
+    link = cfg.link
+    if link.transport == "emulated":
+        return
+    from hil.link.protocol import KeyError_, read_key_file
+    from hil.link.udp import AddressError, check_address
+
+    if not link.robot:
+        fail("link.robot", "link.transport udp needs the robot node's address, "
+                           "udp://HOST:PORT (hil robot ROBOT.yaml --listen udp://HOST:PORT)")
+    if cfg.clock != "realtime":
+        fail("clock", "link.transport udp runs on the wall clock: set clock: realtime "
+                      "(or hil run --realtime)")
+    psk = b""
+    try:
+        psk = read_key_file(link.key_file) if link.key_file else b""
+    except KeyError_ as exc:
+        fail("link.key_file", str(exc))
+    for key in ("robot", "bind"):
+        try:
+            check_address(getattr(link, key), psk, f"link.{key}")
+        except AddressError as exc:
+            fail(f"link.{key}", str(exc))
 
 
 def _above_nyquist(frequency_hz: float, ts: float) -> str:

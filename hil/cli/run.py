@@ -87,6 +87,29 @@ def check_can_log(path: str) -> None:
         raise BadInput(f"--can-log {path}: not writable")
 
 
+def run_master(cfg, args, out: Path) -> int:
+    """The master node of a split loop: the robot side is a robot node across the link."""
+    from hil.link.protocol import KeyError_
+    from hil.link.udp import AddressError
+    from hil.node.master import MasterSession
+
+    try:
+        session = MasterSession(cfg, out_dir=out, progress=not args.quiet,
+                                status=not args.quiet, handle_signals=True)
+    except (AddressError, KeyError_, OSError) as exc:
+        raise BadInput(str(exc)) from None
+    result = session.run()
+    report(cfg, result, out)
+    link = result.summary.get("link", {})
+    if link.get("link_rtt_median_s") is not None:
+        tr = link["transport"]
+        print(f"  link: round trip median {link['link_rtt_median_s'] * 1e6:.0f} us, p99 "
+              f"{link['link_rtt_p99_s'] * 1e6:.0f} us (echo, real part); delivered "
+              f"{tr['delivered']}, superseded {tr['superseded']}, reordered {tr['reordered']}, "
+              f"late {tr['late']}, forged {tr['forged']}")
+    return session_exit("run", result.outcome, result.stop_reason, result.exit_code)
+
+
 def run(args) -> int:
     from hil.cli.bilateral_run import maybe_run
     from hil.session import Session
@@ -104,6 +127,8 @@ def run(args) -> int:
         check_can_log(args.can_log)
         kwargs["can_log"] = args.can_log
     prepare_out(out, args.force)
+    if cfg.link.transport != "emulated":
+        return run_master(cfg, args, out)
     try:
         session = Session(cfg, out_dir=out, progress=not args.quiet,
                           status=cfg.clock == "realtime" and not args.quiet,

@@ -1,0 +1,403 @@
+"""The robot node (``hil robot``): the drive, the robot-side observers and the robot's safety,
+next to the drive, serving one master over a real link.
+
+Lifecycle (ros2_control's): configure (bind the link, open the drive) -> wait for a master's
+HELLO (the terms must agree) -> activate on the first authenticated command (enable the drive)
+-> cycles on this node's own real-time clock -> deactivate (ramp the force to zero, disable)
+-> cleanup (BYE to the master, robot.json). Every ending leaves the drive disabled.
+
+Per cycle, in the in-process cycle's order (:mod:`hil._cycle`): sample the drive and measure
+(velocity, DOB, RFOB); send the feedback with the echo of the command applied over the period
+that just ended; take the newest authenticated command (through the impairment layer); the
+force for the next period (u_d + f_dis, clamped); the safety checks; the drive command.
+
+The watchdog: no fresh authenticated command for ``watchdog_cycles`` cycles and the session
+ends. The force holds the last command, then ramps to zero over the last RAMP cycles of the
+watchdog (a command arriving during the ramp resumes), and the drive is disabled at the
+watchdog's last cycle: exit 3 with the reason.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO, cast
+
+import numpy as np
+
+import drivers
+from drivers.protocol.drive import Drive, DriveError
+from estimator_cy._control import RobotSide
+from hil.clock import RealtimeClock
+from hil.config import RunConfig
+from hil.link import protocol as P
+from hil.link.impair import STAMPS, Impairment
+from hil.link.udp import UdpTransport, check_address
+from hil.node.common import SAMPLE_TIME_TOLERANCE, NodeInterrupted, terms_text
+from hil.session import RAMP_CYCLES, arming_hold_force, ramp_down
+
+log = logging.getLogger("hil.robot")
+
+EXIT = {"completed": 0, "safety_stop": 3, "interrupted": 130, "error": 1}
+#: robot.csv columns
+ROBOT_COLUMNS = ("t", "x", "v", "f_applied", "f_dis", "f_ext_est", "f_ext", "u_d",
+                 "applied_seq", "command_age_cycles", "fresh")
+FLUSH_ROWS = 1024
+#: BYE datagrams sent at the end (one may be lost)
+BYE_COPIES = 3
+
+
+@dataclass
+class RobotResult:
+    outcome: str
+    stop_reason: str
+    summary: dict = field(default_factory=dict)
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT.get(self.outcome, 1)
+
+
+@dataclass
+class _Attached:
+    """The master a session belongs to."""
+
+    session: int
+    key: bytes
+    peer: tuple
+    master_nonce: bytes
+    robot_nonce: bytes
+    hello: tuple  # the HELLO's payload
+    active: bool = False  # an authenticated command has come
+
+
+class RobotNode:
+    """One robot node: ``cfg`` (its sample_time_s, drive, plant, robot, safety, realtime and
+    seed sections are used), listening on ``listen`` (udp://HOST:PORT), ``psk`` the
+    pre-shared key (b"": loopback only). ``watchdog_cycles``: cycles without a fresh command
+    before the drive is disabled (default ``safety.watchdog_cycles``). ``wait_s``: how long to
+    wait for a master (None: until a signal)."""
+
+    def __init__(self, cfg: RunConfig, listen: str, psk: bytes = b"", *,
+                 out_dir: str | Path | None = None, watchdog_cycles: int | None = None,
+                 wait_s: float | None = None, drive: Drive | None = None,
+                 handle_signals: bool = False) -> None:
+        self.cfg = cfg
+        self.ts = cfg.sample_time_s
+        host, port = check_address(listen, psk, "--listen")
+        self.psk = psk
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.watchdog = int(watchdog_cycles or cfg.safety.watchdog_cycles)
+        self.ramp = max(1, min(RAMP_CYCLES, self.watchdog // 2))
+        self.wait_s = wait_s
+        self.handle_signals = handle_signals
+        self.transport = UdpTransport((host, port), psk)
+        self.drive = drive if drive is not None else drivers.open_drive(cfg)
+        r = cfg.robot
+        self.robot = RobotSide(self.ts, r.mass_kg, r.velocity_cutoff_rad_s, r.dob_cutoff_rad_s,
+                               r.dob, r.rfob.bias_force_N, r.rfob.bias_ripple_N,
+                               r.rfob.bias_ripple_period_m, r.rfob.viscous_Ns_per_m)
+        self.hold = arming_hold_force(cfg, cfg.realtime.arming_force)
+        self.attached: _Attached | None = None
+        self.refused = 0
+        self.signal: int | None = None
+        self.figures: dict = {}
+        self._rows = np.full((FLUSH_ROWS, len(ROBOT_COLUMNS)), np.nan)
+        self._nrows = 0
+        self._csv: TextIO | None = None
+
+    @property
+    def address(self) -> str:
+        host, port = self.transport.address
+        return f"udp://{host}:{port}"
+
+    # -- signals -----------------------------------------------------------------------
+    def _on_signal(self, signum, _frame) -> None:
+        self.signal = signum
+
+    def _check_signal(self) -> None:
+        if self.signal is not None:
+            raise NodeInterrupted(self.signal)
+
+    # -- run ---------------------------------------------------------------------------
+    def run(self) -> RobotResult:
+        """Serve one master session to its end; the drive is disabled whatever happens."""
+        old = {}
+        if self.handle_signals and threading.current_thread() is threading.main_thread():
+            old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+            for s in old:
+                signal.signal(s, self._on_signal)
+        outcome, reason, last_f, clock = "completed", "", 0.0, None
+        started = time.time()
+        try:
+            self.drive.open()
+            self._wait_for_master()
+            self.drive.enable()
+            clock = RealtimeClock(self.ts, self.cfg.realtime.spin_margin_s, capacity=1 << 16)
+            outcome, reason, last_f = self._cycles(clock)
+        except _MasterBye as bye:
+            outcome, reason = "completed", f"the master ended the session ({bye})"
+        except NodeInterrupted as exc:
+            outcome, reason = "interrupted", f"signal {exc}"
+        except KeyboardInterrupt:
+            outcome, reason = "interrupted", "signal SIGINT"
+        except DriveError as exc:
+            outcome = "safety_stop" if self.drive.enabled else "error"
+            reason = f"{exc.reason}: {exc}"
+        except Exception as exc:
+            log.exception("robot node error")
+            outcome, reason = "error", f"{type(exc).__name__}: {exc}"
+        finally:
+            disabled_at = self._shutdown(outcome, last_f, clock)
+            self._bye(f"robot node {outcome}" + (f": {reason}" if reason else ""))
+            for s, h in old.items():
+                signal.signal(s, h)
+        summary = self._summary(outcome, reason, started, disabled_at, clock)
+        self.transport.close()
+        return RobotResult(outcome, reason, summary)
+
+    # -- handshake ---------------------------------------------------------------------
+    def _wait_for_master(self) -> None:
+        """Until a master's first authenticated command (answering HELLOs meanwhile)."""
+        t_end = None if self.wait_s is None else time.monotonic() + self.wait_s
+        while True:
+            self._check_signal()
+            if t_end is not None and time.monotonic() > t_end:
+                raise TimeoutError(f"no master within {self.wait_s:g} s")
+            self.transport.wait(0.1)
+            arrival = self.transport.take_newest()
+            self._control()
+            a = self.attached
+            if arrival is not None and a is not None and arrival.datagram.kind == P.Kind.COMMAND:
+                a.active = True
+                log.info("master %s attached (session %016x)", a.peer, a.session)
+                self.first_command = arrival
+                return
+
+    def _control(self) -> None:
+        """HELLOs (accept, repeat the answer, or refuse) and BYEs waiting in the transport."""
+        while self.transport.control:
+            arr = self.transport.control.popleft()
+            d = arr.datagram
+            if d.kind == P.Kind.HELLO:
+                self._hello(arr)
+            elif d.kind == P.Kind.BYE and self.attached is not None \
+                    and arr.source == self.attached.peer:
+                raise _MasterBye(str(d.payload))
+
+    def _hello(self, arr) -> None:
+        d, a = arr.datagram, self.attached
+        hello = d.payload
+        arch, ts, nonce = hello[0], hello[1], hello[2]
+        if a is not None and a.peer == arr.source and a.master_nonce == nonce:
+            self._welcome(a)  # the master repeats a HELLO whose answer it missed
+            return
+        why = ""
+        if a is not None and a.active:
+            why = (f"refused: a master ({a.peer[0]}:{a.peer[1]}) is attached to this robot "
+                   f"node; one master at a time")
+        elif arch not in tuple(P.Architecture):
+            why = f"refused: architecture {arch} unknown (this node: {terms_text(self.ts)})"
+        elif arch != P.Architecture.POSITION:
+            why = f"refused: architecture {P.Architecture(arch).name.lower()} not served here"
+        elif abs(ts - self.ts) > SAMPLE_TIME_TOLERANCE * self.ts:
+            why = (f"refused: sample time {ts * 1e3:g} ms, this robot node runs at "
+                   f"{self.ts * 1e3:g} ms")
+        if why:
+            self.refused += 1
+            log.warning("%s (from %s)", why, arr.source)
+            self.transport.send(P.Kind.REFUSE, why, to=arr.source)
+            return
+        session, rn = P.new_session_id(), P.new_nonce()
+        key = P.session_key(self.psk, nonce, rn, session)
+        self.attached = _Attached(session, key, arr.source, nonce, rn, hello)
+        self.transport.set_session(session, key, arr.source)
+        self._welcome(self.attached)
+
+    def _welcome(self, a: _Attached) -> None:
+        t = self.transport
+        t.session = a.session
+        t.send(P.Kind.WELCOME, (a.robot_nonce, self.watchdog), to=a.peer)
+
+    # -- cycles ------------------------------------------------------------------------
+    def _cycles(self, clock: RealtimeClock) -> tuple[str, str, float]:
+        """The cycles until the master's BYE, the watchdog, a safety stop or a signal:
+        (outcome, reason, the last force [N])."""
+        a = self.attached
+        assert a is not None
+        ts, s, robot, drive, transport = self.ts, self.cfg.safety, self.robot, self.drive, \
+            self.transport
+        hello = a.hello
+        imp = Impairment(COMMAND_FIELDS, ts, hello[6], hello[3], hello[4], hello[5] * 2 + 1)
+        force_limit = s.force_limit_N
+        u_d, applied_seq, flags = 0.0, -1, P.CMD_ARMING
+        delivered_at, applied_emulated = math.nan, 0.0
+        last_cmd_k = 0
+        f = 0.0
+        k = 0
+        stale_max = 0
+        self._open_csv()
+        pending = [self.first_command]
+        clock.start()
+        try:
+            while True:
+                self._check_signal()
+                missed = clock.wait()
+                if missed:
+                    drive.skip(missed)
+                    robot.gap += missed
+                k = clock.cycle
+                t = k * ts
+                fb = drive.sample()
+                armed = not (flags & P.CMD_ARMING)
+                if fb.fresh and armed:
+                    robot.py_measure(fb.position_m)
+                elif armed:
+                    robot.gap += 1
+                now = transport.clock()
+                status = (P.FB_ENABLED if drive.enabled else 0) | \
+                    (P.FB_FRESH if fb.fresh else 0) | (0 if armed else P.FB_ARMING)
+                held = now - delivered_at if applied_seq >= 0 else 0.0
+                transport.send(P.Kind.FEEDBACK, (
+                    fb.position_m, robot.v, robot.f_ext_est, f, robot.f_dis, fb.contact_force_N,
+                    applied_emulated, status), echo_seq=applied_seq, echo_held_s=held)
+                arrival = transport.take_newest()
+                self._control()
+                if arrival is not None:
+                    pending.append(arrival)
+                for arr in pending:
+                    if arr.datagram.kind == P.Kind.COMMAND:
+                        last_cmd_k = k
+                        pay = cast(tuple, arr.datagram.payload)
+                        delay = min(max(float(pay[1]), 0.0), hello[6]) \
+                            if math.isfinite(pay[1]) else 0.0
+                        imp.push(t, delay, arr, pay)
+                pending = []
+                row = imp.receive(t)
+                if row is not None:
+                    u_d, flags = float(row[STAMPS]), int(row[STAMPS + 2])
+                    applied_seq = int(row[0])
+                    delivered_at = transport.clock()
+                    applied_emulated = delivered_at - float(row[4])
+                stale = k - last_cmd_k
+                stale_max = max(stale_max, stale)
+                if stale >= self.watchdog:
+                    drive.command(0.0)
+                    self.figures["watchdog"] = {"cycles_without_command": stale,
+                                                "last_command_cycle": last_cmd_k,
+                                                "tripped_cycle": k}
+                    return "safety_stop", (
+                        f"watchdog: no fresh authenticated command for {stale} cycles "
+                        f"({stale * ts * 1e3:.0f} ms)"), 0.0
+                scale = min(1.0, (self.watchdog - stale) / self.ramp)
+                if not armed:
+                    f = self.hold(fb.position_m)
+                    robot.f_prev = f
+                else:
+                    f = robot.py_actuate(u_d if math.isfinite(u_d) else 0.0, force_limit)
+                f *= scale
+                stop = self._safety(fb.position_m)
+                self._record(t, fb, f, u_d, applied_seq, stale)
+                if stop:
+                    drive.command(0.0)
+                    return "safety_stop", stop, 0.0
+                drive.command(f)
+        except _MasterBye as bye:
+            self.figures["stale_command_cycles_max"] = stale_max
+            return "completed", f"the master ended the session ({bye})", f
+        finally:
+            self.figures.setdefault("stale_command_cycles_max", stale_max)
+            self.figures["cycles"] = k
+            self._flush()
+
+    def _safety(self, x: float) -> str:
+        s = self.cfg.safety
+        if not math.isfinite(x):
+            return "non-finite position (nan/inf from the drive)"
+        if x < s.min_position_m or x > s.max_position_m:
+            return (f"soft_position_limit: x = {x:.4g} m outside [{s.min_position_m}, "
+                    f"{s.max_position_m}] m")
+        if not math.isfinite(self.robot.f_dis):
+            return "non-finite force (DOB output nan/inf)"
+        return ""
+
+    # -- ending ------------------------------------------------------------------------
+    def _shutdown(self, outcome: str, last_f: float, clock) -> float | None:
+        """Ramp (interrupted or ended by the master, the drive still enabled), disable,
+        close; returns the wall time [s, time.time] the drive was disabled."""
+        drive = self.drive
+        try:
+            if outcome in ("interrupted", "completed") and clock is not None:
+                ramp_down([(drive, last_f)], clock)
+        finally:
+            try:
+                drive.disable()
+            finally:
+                disabled = time.time()
+                try:
+                    drive.close()
+                except Exception as exc:  # noqa: BLE001
+                    log.warning("drive close failed: %s", exc)
+        return disabled
+
+    def _bye(self, reason: str) -> None:
+        a = self.attached
+        if a is None:
+            return
+        for _ in range(BYE_COPIES):
+            self.transport.send(P.Kind.BYE, reason, to=a.peer)
+
+    def _summary(self, outcome, reason, started, disabled_at, clock) -> dict:
+        a = self.attached
+        summary = {
+            "node": "robot", "outcome": outcome, "stop_reason": reason,
+            "address": self.address, "sample_time_s": self.ts, "drive": self.drive.kind,
+            "watchdog_cycles": self.watchdog, "ramp_cycles": self.ramp,
+            "session": f"{a.session:016x}" if a else None,
+            "master": f"{a.peer[0]}:{a.peer[1]}" if a else None,
+            "refused_masters": self.refused, "link": self.transport.stats(),
+            "started_unix": started, "disabled_unix": disabled_at,
+            "timing": clock.summary() if clock is not None else {}, **self.figures}
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / "robot.json").write_text(json.dumps(summary, indent=1, default=str))
+        return summary
+
+    # -- recording ---------------------------------------------------------------------
+    def _open_csv(self) -> None:
+        if self.out_dir is None:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._csv = open(self.out_dir / "robot.csv", "w")  # noqa: SIM115 (closed in _flush)
+        self._csv.write(",".join(ROBOT_COLUMNS) + "\n")
+
+    def _record(self, t, fb, f, u_d, applied_seq, stale) -> None:
+        r = self._rows[self._nrows]
+        robot = self.robot
+        r[:] = (t, fb.position_m, robot.v, f, robot.f_dis, robot.f_ext_est, fb.contact_force_N,
+                u_d, applied_seq, stale, 1.0 if fb.fresh else 0.0)
+        self._nrows += 1
+        if self._nrows == FLUSH_ROWS:
+            self._flush(keep_open=True)
+
+    def _flush(self, keep_open: bool = False) -> None:
+        if self._csv is not None and self._nrows:
+            np.savetxt(self._csv, self._rows[:self._nrows], delimiter=",", fmt="%.10g")
+            self._csv.flush()
+        self._nrows = 0
+        if not keep_open and self._csv is not None:
+            self._csv.close()
+            self._csv = None
+
+
+#: COMMAND payload fields kept by the impairment layer (u, emulated delay, flags)
+COMMAND_FIELDS = 3
+
+
+class _MasterBye(Exception):
+    """The attached master sent BYE."""

@@ -1,0 +1,188 @@
+"""The link protocol (hil.link.protocol), the transport interface over loopback UDP
+(hil.link.transport, hil.link.udp) and the impairment layer (hil.link.impair)."""
+from __future__ import annotations
+
+import struct
+import time
+
+import pytest
+
+from hil.link import protocol as P
+from hil.link.impair import STAMPS, Impairment
+from hil.link.transport import Arrival
+from hil.link.udp import AddressError, UdpTransport, check_address, parse_address
+
+KEY = b"0123456789abcdef0123456789abcdef"
+
+
+def _pair(key: bytes = KEY, session: int = 7):
+    a = UdpTransport(("127.0.0.1", 0))
+    b = UdpTransport(("127.0.0.1", 0), peer=a.address)
+    a.set_session(session, key, b.address)
+    b.set_session(session, key, a.address)
+    return a, b
+
+
+def _drain(t, timeout_s: float = 5.0, want: int = 1):
+    """take_newest until ``want`` datagrams were read or the timeout passes (generous: a
+    busy machine)."""
+    got = None
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        t.wait(0.05)
+        r = t.take_newest()
+        got = r or got
+        if t.counts["received"] >= want:
+            break
+    return got
+
+
+def test_pack_unpack_round_trip_every_kind():
+    cases = {P.Kind.HELLO: (1, 0.001, b"n" * 16, 0.0, 0.0, 3, 1.0, 50, 1000),
+             P.Kind.WELCOME: (b"r" * 16, 50), P.Kind.COMMAND: (1.5, 0.1, P.CMD_ARMING),
+             P.Kind.FEEDBACK: (0.01, 0.2, -0.3, 1.0, 2.0, float("nan"), 0.1, 3),
+             P.Kind.REFUSE: "refused: why", P.Kind.BYE: "done"}
+    for kind, payload in cases.items():
+        data = P.pack(KEY, kind, 9, 42, 1.25, 41, 0.0005, payload)
+        assert len(data) <= P.MAX_DATAGRAM
+        d = P.unpack(KEY, data)
+        assert (d.kind, d.session, d.seq, d.send_time_s, d.echo_seq, d.echo_held_s) == (
+            kind, 9, 42, 1.25, 41, 0.0005)
+        if kind == P.Kind.FEEDBACK:
+            assert d.payload[:5] == payload[:5] and d.payload[7] == 3
+        else:
+            assert d.payload == payload
+
+
+def test_unpack_refuses_bad_tag_size_version_and_layout():
+    data = P.pack(KEY, P.Kind.COMMAND, 1, 1, 0.0, payload=(1.0, 0.0, 0))
+    with pytest.raises(P.ProtocolError) as e:
+        P.unpack(b"another key of enough length!!!!", data)
+    assert e.value.counter == "forged"
+    flipped = bytearray(data)
+    flipped[P.HEADER.size] ^= 1  # one payload bit
+    with pytest.raises(P.ProtocolError, match="tag"):
+        P.unpack(KEY, bytes(flipped))
+    with pytest.raises(P.ProtocolError) as e:
+        P.unpack(KEY, b"x" * (P.MAX_DATAGRAM + 1))
+    assert e.value.counter == "oversized"
+    # a well-signed datagram of another version, and one with a payload of the wrong size
+    head = P.HEADER.pack(P.MAGIC, P.VERSION + 1, P.Kind.COMMAND, 1, 1, 0.0, -1, 0.0)
+    body = head + P.COMMAND.pack(1.0, 0.0, 0)
+    import hashlib
+    import hmac
+
+    with pytest.raises(P.ProtocolError) as e:
+        P.unpack(KEY, body + hmac.new(KEY, body, hashlib.sha256).digest())
+    assert e.value.counter == "version"
+    head = P.HEADER.pack(P.MAGIC, P.VERSION, P.Kind.COMMAND, 1, 1, 0.0, -1, 0.0)
+    body = head + struct.pack("<d", 1.0)
+    with pytest.raises(P.ProtocolError, match="payload of 8 bytes"):
+        P.unpack(KEY, body + hmac.new(KEY, body, hashlib.sha256).digest())
+
+
+def test_session_keys_differ_by_nonce_and_session():
+    k = P.session_key(KEY, b"m" * 16, b"r" * 16, 5)
+    assert k != P.session_key(KEY, b"m" * 16, b"s" * 16, 5)
+    assert k != P.session_key(KEY, b"m" * 16, b"r" * 16, 6)
+    assert k != P.session_key(b"", b"m" * 16, b"r" * 16, 5)
+
+
+def test_replay_window_classifies():
+    w = P.ReplayWindow()
+    assert [w.check(s) for s in (1, 3, 2, 3, 2, 1)] == [
+        "new", "new", "reordered", "replayed", "replayed", "replayed"]
+    assert w.check(200) == "new"
+    assert w.check(200 - P.REPLAY_WINDOW) == "late"
+    assert w.check(199) == "reordered"
+
+
+def test_transport_newest_only_and_counters():
+    a, b = _pair()
+    try:
+        for u in (1.0, 2.0, 3.0):
+            b.send(P.Kind.COMMAND, (u, 0.0, 0))
+        got = _drain(a, want=3)
+        assert got is not None and got.datagram.payload[0] == 3.0
+        assert a.counts["delivered"] >= 1
+        assert a.counts["received"] == 3
+        assert a.counts["superseded"] + a.counts["delivered"] == 3
+    finally:
+        a.close()
+        b.close()
+
+
+def test_transport_counts_forged_replayed_oversized_wrong_session_foreign():
+    a, b = _pair()
+    other = UdpTransport(("127.0.0.1", 0), peer=a.address)
+    try:
+        good = P.pack(KEY, P.Kind.COMMAND, 7, 100, 0.0, payload=(1.0, 0.0, 0))
+        b.sock.sendto(good, a.address)
+        b.sock.sendto(good, a.address)  # replayed
+        b.sock.sendto(good[:-1] + bytes([good[-1] ^ 1]), a.address)  # forged tag
+        b.sock.sendto(b"\0" * 1400, a.address)  # oversized
+        b.sock.sendto(P.pack(KEY, P.Kind.COMMAND, 8, 101, 0.0, payload=(9.0, 0.0, 0)),
+                      a.address)  # another session
+        other.sock.sendto(P.pack(KEY, P.Kind.COMMAND, 7, 102, 0.0, payload=(9.0, 0.0, 0)),
+                          a.address)  # the right key from another address
+        delivered = []
+        t_end = time.monotonic() + 5.0
+        while a.counts["received"] < 6 and time.monotonic() < t_end:
+            a.wait(0.05)
+            r = a.take_newest()
+            if r is not None:
+                delivered.append(r.datagram.payload[0])
+        c = a.counts
+        assert delivered == [1.0]
+        assert (c["replayed"], c["forged"], c["oversized"], c["wrong_session"],
+                c["foreign"]) == (1, 1, 1, 1, 1)
+    finally:
+        for t in (a, b, other):
+            t.close()
+
+
+def test_handshake_kinds_go_to_control_with_the_handshake_key():
+    a, b = _pair()
+    try:
+        b.send(P.Kind.HELLO, (1, 0.001, b"n" * 16, 0.0, 0.0, 0, 1.0, 50, 10))
+        assert _drain(a) is None
+        assert len(a.control) == 1 and a.control[0].datagram.kind == P.Kind.HELLO
+    finally:
+        a.close()
+        b.close()
+
+
+def test_addresses_and_keys(tmp_path):
+    assert parse_address("udp://127.0.0.1:5000") == ("127.0.0.1", 5000)
+    assert parse_address("udp://[::1]:5000") == ("::1", 5000)
+    for bad in ("tcp://127.0.0.1:1", "udp://127.0.0.1", "127.0.0.1:5", "udp://h:99999"):
+        with pytest.raises(AddressError):
+            parse_address(bad)
+    with pytest.raises(AddressError, match="not a loopback address, and no pre-shared key"):
+        check_address("udp://192.0.2.1:5000", b"", "--listen")
+    assert check_address("udp://192.0.2.1:5000", KEY, "--listen") == ("192.0.2.1", 5000)
+    short = tmp_path / "short.key"
+    short.write_bytes(b"abc\n")
+    with pytest.raises(P.KeyError_, match="need at least 16"):
+        P.read_key_file(str(short))
+    with pytest.raises(P.KeyError_, match="No such file"):
+        P.read_key_file(str(tmp_path / "none.key"))
+    good = tmp_path / "good.key"
+    good.write_bytes(KEY + b"\n")
+    assert P.read_key_file(str(good)) == KEY
+
+
+def test_impairment_delays_loses_and_keeps_stamps():
+    d = P.Datagram(P.Kind.COMMAND, 1, 5, 0.25, 3, 0.001, (2.0, 0.0, 0))
+    imp = Impairment(3, 0.001, 1.0)
+    imp.push(1.0, 0.1, Arrival(d, 10.0, None), d.payload)
+    assert imp.receive(1.099) is None
+    row = imp.receive(1.1)
+    assert row is not None
+    assert list(row[:STAMPS]) == [5, 0.25, 3, 0.001, 10.0] and row[STAMPS] == 2.0
+    lossy = Impairment(3, 0.001, 1.0, loss_probability=0.5, seed=1)
+    for i in range(200):
+        lossy.push(i * 0.001, 0.0, Arrival(d, 0.0, None), d.payload)
+        lossy.receive(i * 0.001)
+    s = lossy.stats()
+    assert s["sent"] == 200 and 0 < s["lost"] < 200 and s["delivered"] == 200 - s["lost"]

@@ -229,17 +229,23 @@ class MasterSession(Session):
         budget = max(2 * needed, int(math.ceil(rt.arming_timeout_s / ts)))
         clock = RealtimeClock(ts, rt.spin_margin_s, capacity=budget)
         rtts, phases = [], []
-        consecutive = best = stale = 0
+        consecutive = best = stale = host_stalls = 0
         aligned = False
         i = 0
         clock.start()
         while i < budget and consecutive < needed:
             self._check_signal()
-            clock.wait()
+            missed = clock.wait()
+            # a deadline this process missed (or woke late for) counts neither for nor
+            # against the link
+            stalled = missed > 0 or clock.last_lateness_s > HOST_STALL_FRACTION * ts
+            host_stalls += stalled
             arr = t.take_newest()
             self._robot_control()
             i += 1
-            if arr is not None and arr.datagram.kind == P.Kind.FEEDBACK:
+            if arr is None and stalled:
+                pass
+            elif arr is not None and arr.datagram.kind == P.Kind.FEEDBACK:
                 consecutive += 1
                 best = max(best, consecutive)
                 rtt = self._link_rtt(arr)
@@ -262,7 +268,7 @@ class MasterSession(Session):
                    "link_rtt_median_s": float(np.median(r)) if r.size else None,
                    "link_rtt_p99_s": float(np.percentile(r, 99)) if r.size else None,
                    "link_rtt_max_s": float(r.max()) if r.size else None,
-                   "missed_cycles": int(clock.missed_cycles)}
+                   "missed_cycles": int(clock.missed_cycles), "host_stalls": host_stalls}
         if not figures["passed"]:
             figures["reason"] = (f"arming over the link: fresh feedback in at most {best} "
                                  f"consecutive cycles of {i} (needed {needed})")

@@ -18,6 +18,7 @@ watchdog's last cycle: exit 3 with the reason.
 """
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -138,6 +139,13 @@ class RobotNode:
             self.drive.open()
             self._wait_for_master()
             self.drive.enable()
+            from hil.rtsched import apply_realtime_settings
+
+            rt = self.cfg.realtime
+            self.figures["realtime_warnings"] = apply_realtime_settings(
+                rt.priority, rt.cpu, rt.lock_memory)
+            gc.collect()
+            gc.disable()
             clock = RealtimeClock(self.ts, self.cfg.realtime.spin_margin_s, capacity=1 << 16)
             outcome, reason, last_f = self._cycles(clock)
         except _MasterBye as bye:
@@ -154,6 +162,10 @@ class RobotNode:
             outcome, reason = "error", f"{type(exc).__name__}: {exc}"
         finally:
             disabled_at = self._shutdown(outcome, last_f, clock)
+            gc.enable()
+            from hil.rtsched import restore
+
+            restore()
             self._bye(f"robot node {outcome}" + (f": {reason}" if reason else ""))
             for s, h in old.items():
                 signal.signal(s, h)

@@ -267,6 +267,11 @@ def _axis_config(cfg: BilateralConfig, role: str, base: Path, origin: Origin | N
         plant["plant"] = env
         merged = _deep_merge(merged, plant)
     axis: RunConfig = build(RunConfig, merged)
+    if axis.link.transport != "emulated":
+        raise ConfigError(f"link.transport {axis.link.transport}: a bilateral scenario runs over "
+                          f"the emulated link only for now (link protocol 1 carries the "
+                          f"single-axis architecture; docs/link-protocol.md)", "link.transport",
+                          _origin_for(merged, "link"))
     validate(axis, lambda key: _origin_for(merged, key))
     if axis.drive.kind not in ("direct", "serial", "canopen"):
         raise ConfigError(f"the {role} drive is {axis.drive.kind!r}: bilateral sessions run on "

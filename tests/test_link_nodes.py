@@ -26,11 +26,16 @@ HIL = str(Path(sys.executable).with_name("hil"))
 SCENARIO = "thesis2-smith-right-delay"
 KEY = b"test-link-key-0123456789abcdef"
 TIMEOUT = 120
+#: watchdogs for the tests that are not about them [cycles]: a busy machine stalls for tens of
+#: milliseconds now and then
+WATCHDOG = "1000"
 
 
 def start_robot(out: Path, *extra: str, listen: str = "udp://127.0.0.1:0",
                 prefix: tuple[str, ...] = ()) -> tuple[subprocess.Popen, str]:
     """A robot node; returns it and the address it listens on."""
+    if "--watchdog-cycles" not in extra:
+        extra = (*extra, "--watchdog-cycles", WATCHDOG)
     proc = subprocess.Popen([*prefix, HIL, "robot", SCENARIO, "--listen", listen, "--out",
                              str(out), "--wait", "90", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -47,7 +52,12 @@ def start_robot(out: Path, *extra: str, listen: str = "udp://127.0.0.1:0",
 def master_cmd(robot: str, out: Path, duration_s: float, *extra: str) -> list[str]:
     return [HIL, "run", SCENARIO, "--realtime", "--set", "link.transport=udp", "--set",
             f"link.robot={robot}", "--set", f"duration_s={duration_s}", "--out", str(out),
-            "--set", "realtime.arming_timeout_s=20", "--no-plots", "--quiet", *extra]
+            "--set", "realtime.arming_timeout_s=20", "--set", "realtime.arming_cycles=10",
+            "--set", f"safety.watchdog_cycles={WATCHDOG}",
+            # 20 ms emulated on top, the Smith predictor told so: a loop that stays stable
+            # through a busy machine's stalls, so that each test ends where it means to
+            "--set", "link.round_trip.delay_s=0.02", "--set", "controller.smith_delay_s=0.02",
+            "--no-plots", "--quiet", *extra]
 
 
 def finish(proc: subprocess.Popen) -> tuple[int, str, str]:
@@ -92,17 +102,17 @@ def test_split_run_completes_and_records_the_link(tmp_path):
     rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
     assert rj["outcome"] == "completed" and "master ended the session" in rj["stop_reason"]
     assert rj["disabled_unix"] is not None
-    # the master's recording: the emulated 0.2 s on top of the link, measured by the echo
+    # the master's recording: the emulated 20 ms on top of the link, measured by the echo
     data = np.genfromtxt(tmp_path / "master" / "samples.csv", delimiter=",", names=True)
     rtt = data["rtt_true"][np.isfinite(data["rtt_true"])]
-    assert rtt.size > 0 and np.median(rtt) >= 0.2
+    assert rtt.size > 0 and np.median(rtt) >= 0.02
     rows = np.genfromtxt(tmp_path / "robot" / "robot.csv", delimiter=",", names=True)
     seq = rows["applied_seq"][rows["applied_seq"] >= 0]
     assert seq.size > 0 and np.all(np.diff(seq) >= 0)  # delivery never goes back
 
 
 def test_master_killed_the_robot_disables_after_its_watchdog(tmp_path):
-    robot, addr = start_robot(tmp_path / "robot", "--watchdog-cycles", "40")
+    robot, addr = start_robot(tmp_path / "robot", "--watchdog-cycles", "200")
     master = subprocess.Popen(master_cmd(addr, tmp_path / "master", 60),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -114,13 +124,42 @@ def test_master_killed_the_robot_disables_after_its_watchdog(tmp_path):
     assert rc == 3, out + err
     rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
     assert rj["outcome"] == "safety_stop"
-    assert rj["stop_reason"].startswith("watchdog: no fresh authenticated command for 40 cycles")
+    assert rj["stop_reason"].startswith("watchdog: no fresh authenticated command for 200 cycles")
     w = rj["watchdog"]
-    assert w["cycles_without_command"] == 40 and w["tripped_cycle"] - w["last_command_cycle"] == 40
+    assert w["cycles_without_command"] == 200
+    assert w["tripped_cycle"] - w["last_command_cycle"] == 200
     rows = np.genfromtxt(tmp_path / "robot" / "robot.csv", delimiter=",", names=True)
     # the force ramped to zero over the last cycles of the watchdog
     assert rows["f_applied"][-1] == 0.0 or abs(rows["f_applied"][-1]) < abs(
         rows["f_applied"][rows["command_age_cycles"] == 0][-1]) + 1e-12
+
+
+def test_robot_node_on_the_virtual_servo(tmp_path):
+    """Any drive backend at the robot node: the virtual servo over CANopen (in-process bus),
+    at 2 ms (its Python CANopen path is too slow for 1 ms on a busy machine)."""
+    drive = Path(__file__).resolve().parents[1] / "configs" / "drives" / \
+        "virtual-servo-inprocess.yaml"
+    robot, addr = start_robot(tmp_path / "robot", "--drive", str(drive), "--set",
+                              "sample_time_s=0.002")
+    m = subprocess.run(master_cmd(addr, tmp_path / "master", 1.0, "--set",
+                                  "sample_time_s=0.002"),
+                       capture_output=True, text=True, timeout=TIMEOUT)
+    rc, out, err = finish(robot)
+    assert m.returncode == 0, m.stdout + m.stderr
+    assert rc == 0, out + err
+    rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
+    assert rj["drive"] == "canopen" and rj["outcome"] == "completed"
+
+
+def test_sample_times_that_differ_are_refused(tmp_path):
+    robot, addr = start_robot(tmp_path / "robot", "--wait", "30")
+    m = subprocess.run(master_cmd(addr, tmp_path / "master", 1.0, "--set",
+                                  "sample_time_s=0.002"),
+                       capture_output=True, text=True, timeout=TIMEOUT)
+    robot.send_signal(signal.SIGINT)
+    finish(robot)
+    assert m.returncode == 1
+    assert "refused: sample time 2 ms, this robot node runs at 1 ms" in m.stderr
 
 
 def test_robot_killed_the_master_stops_on_its_feedback_watchdog(tmp_path):
@@ -273,7 +312,7 @@ def test_flood_of_forged_replayed_and_oversized_datagrams_applies_none(tmp_path)
             m.raw(P.pack(key, P.Kind.COMMAND, session ^ 1, 10**6 + i, 0.0,
                          payload=(50.0, 0.0, 0)))
             n_session += 1
-            if i % 10 == 0:
+            if i % 4 == 0:
                 m.command(0.0)
                 time.sleep(0.001)
         for _ in range(3):
@@ -284,10 +323,15 @@ def test_flood_of_forged_replayed_and_oversized_datagrams_applies_none(tmp_path)
     assert rc == 0, out + err
     rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
     c = rj["link"]
-    assert c["forged"] == n_forged
-    assert c["replayed"] + c["late"] == n_replayed
-    assert c["oversized"] == n_oversized
-    assert c["wrong_session"] == n_session
+    counted = {"forged": c["forged"], "replayed": c["replayed"] + c["late"],
+               "oversized": c["oversized"], "wrong_session": c["wrong_session"]}
+    sent = {"forged": n_forged, "replayed": n_replayed, "oversized": n_oversized,
+            "wrong_session": n_session}
+    if c["kernel_dropped"] == 0:
+        assert counted == sent  # every one read was counted under its reason
+    else:  # what the kernel dropped for a full buffer was never read, and is counted apart
+        assert all(counted[k] <= sent[k] for k in sent)
+        assert sum(counted.values()) + c["kernel_dropped"] >= sum(sent.values())
     rows = np.genfromtxt(tmp_path / "robot" / "robot.csv", delimiter=",", names=True)
     assert np.all(rows["u_d"][np.isfinite(rows["u_d"])] == 0.0)  # no 50 N ever applied
     seq = rows["applied_seq"][rows["applied_seq"] >= 0]

@@ -186,3 +186,54 @@ def test_impairment_delays_loses_and_keeps_stamps():
         lossy.receive(i * 0.001)
     s = lossy.stats()
     assert s["sent"] == 200 and 0 < s["lost"] < 200 and s["delivered"] == 200 - s["lost"]
+
+
+def test_remote_cycle_records_the_echo_round_trip_and_its_age():
+    """LoopCore.remote_cycle (the master node's stages): the round trip measured from the echo
+    is rtt_true when delivered and grows one period per cycle without newer feedback."""
+    from hil._cycle import ALL_COLUMNS
+    from hil.config import load_config
+    from hil.session import Session
+
+    cfg = load_config("configs/scenarios/thesis2-smith-right-delay.yaml",
+                      ["duration_s=0.05"])
+    s = Session(cfg)
+    core, ts = s.core, cfg.sample_time_s
+    col = {c: i for i, c in enumerate(ALL_COLUMNS)}
+    news = [True, False, False, True, False]
+    for k, new in enumerate(news):
+        u = core.remote_cycle(new, 0.001 * k, 0.0, 0.0, float(k), 0.2 if new else float("nan"),
+                              0.5, 0.1, float("nan"), new, 0.0)
+        assert u == s.master.u
+    rtt = [s.rec[k, col["rtt_true"]] for k in range(len(news))]
+    assert rtt == pytest.approx([0.2, 0.2 + ts, 0.2 + 2 * ts, 0.2, 0.2 + ts])
+    assert s.rec[2, col["x"]] == 0.0 and s.rec[3, col["x"]] == pytest.approx(0.003)
+    assert s.rec[3, col["f_applied"]] == 0.5 and s.rec[3, col["f_dis"]] == 0.1
+    assert [s.rec[k, col["fresh"]] for k in range(len(news))] == [1.0, 0.0, 0.0, 1.0, 0.0]
+    s.drive.close()
+
+
+def test_udp_transport_config_checks():
+    from hil.config import ConfigError, load_config
+
+    path = "configs/scenarios/thesis2-smith-right-delay.yaml"
+    with pytest.raises(ConfigError, match="needs the robot node's address"):
+        load_config(path, ["link.transport=udp", "clock=realtime"])
+    with pytest.raises(ConfigError, match="runs on the wall clock"):
+        load_config(path, ["link.transport=udp", "link.robot=udp://127.0.0.1:47000"])
+    with pytest.raises(ConfigError, match="not a loopback address"):
+        load_config(path, ["link.transport=udp", "link.robot=udp://192.0.2.1:47000",
+                           "clock=realtime"])
+    cfg = load_config(path, ["link.transport=udp", "link.robot=udp://127.0.0.1:47000",
+                             "clock=realtime"])
+    assert cfg.link.transport == "udp"
+    assert load_config(path).link.transport == "emulated"  # the default is unchanged
+
+
+def test_bilateral_over_a_real_link_is_refused_in_one_line():
+    from hil.bilateral import load_bilateral
+    from hil.config import ConfigError
+
+    with pytest.raises(ConfigError, match="bilateral scenario runs over the emulated link"):
+        load_bilateral("configs/scenarios/bilateral5b-self-correcting-sine.yaml",
+                       ["link.transport=udp"])

@@ -21,13 +21,15 @@ from typing import Any
 from hil.link import protocol as P
 
 #: datagrams read per call of :meth:`Transport.take_newest` at most (a flood waits for the
-#: next cycle instead of stretching this one)
-MAX_DRAIN = 256
+#: next cycle instead of stretching this one: 64 checked tags cost well under a period; what
+#: the kernel then drops for a full buffer is counted as kernel_dropped)
+MAX_DRAIN = 64
 #: control datagrams (HELLO, BYE, ...) kept for the node, newest last
 CONTROL_KEEP = 8
 
 COUNTERS = ("sent", "send_errors", "received", "delivered", "superseded", "reordered", "late",
-            "replayed", "forged", "oversized", "version", "wrong_session", "foreign")
+            "replayed", "forged", "oversized", "version", "wrong_session", "foreign",
+            "kernel_dropped")
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,9 @@ SOCKET_BUFFER = 64 * 1024
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux")
                          else None)
 _TIMESPEC = struct.Struct("@qq")
+#: Linux's SO_RXQ_OVFL: the count of datagrams the kernel dropped for a full buffer
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+_U32 = struct.Struct("@I")
 
 
 class AddressError(ValueError):
@@ -95,7 +98,12 @@ class UdpTransport(Transport):
                 self.kernel_stamps = True
             except OSError:
                 pass
-        self._anc = socket.CMSG_SPACE(_TIMESPEC.size)
+        if SO_RXQ_OVFL is not None:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            except OSError:
+                pass
+        self._anc = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
         self.default_to = None
         if peer is not None:
             info = socket.getaddrinfo(peer[0], peer[1], family, socket.SOCK_DGRAM)
@@ -126,6 +134,9 @@ class UdpTransport(Transport):
                     sec, nsec = _TIMESPEC.unpack_from(data)
                     # the kernel's wall-clock stamp moved onto this node's monotonic clock
                     self.last_stamp = self.clock() - (time.time() - (sec + nsec * 1e-9))
+                elif level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL \
+                        and len(data) >= _U32.size:
+                    self.counts["kernel_dropped"] = _U32.unpack_from(data)[0]
             return bytes(self._buf[:n]), addr
         return None
 

@@ -31,7 +31,6 @@ from typing import TextIO, cast
 
 import numpy as np
 
-import drivers
 from drivers.protocol.drive import Drive, DriveError
 from estimator_cy._control import RobotSide
 from hil.clock import RealtimeClock
@@ -40,7 +39,7 @@ from hil.link import protocol as P
 from hil.link.impair import STAMPS, Impairment
 from hil.link.udp import UdpTransport, check_address
 from hil.node.common import SAMPLE_TIME_TOLERANCE, NodeInterrupted, terms_text
-from hil.session import RAMP_CYCLES, arming_hold_force, ramp_down
+from hil.session import RAMP_CYCLES, arming_hold_force, open_drive, prepare_realtime, ramp_down
 
 log = logging.getLogger("hil.robot")
 
@@ -98,7 +97,7 @@ class RobotNode:
         self.wait_s = wait_s
         self.handle_signals = handle_signals
         self.transport = UdpTransport((host, port), psk)
-        self.drive = drive if drive is not None else drivers.open_drive(cfg)
+        self.drive = drive if drive is not None else open_drive(cfg)
         r = cfg.robot
         self.robot = RobotSide(self.ts, r.mass_kg, r.velocity_cutoff_rad_s, r.dob_cutoff_rad_s,
                                r.dob, r.rfob.bias_force_N, r.rfob.bias_ripple_N,
@@ -139,13 +138,9 @@ class RobotNode:
             self.drive.open()
             self._wait_for_master()
             self.drive.enable()
-            from hil.rtsched import apply_realtime_settings
-
-            rt = self.cfg.realtime
-            self.figures["realtime_warnings"] = apply_realtime_settings(
-                rt.priority, rt.cpu, rt.lock_memory)
-            gc.collect()
-            gc.disable()
+            # scheduling, the drive's feedback wait capped to the period, the collector off
+            self.figures["realtime_warnings"] = prepare_realtime(
+                self.cfg.realtime, self.ts, {"": self.drive})
             clock = RealtimeClock(self.ts, self.cfg.realtime.spin_margin_s, capacity=1 << 16)
             outcome, reason, last_f = self._cycles(clock)
         except _MasterBye as bye:

@@ -145,6 +145,8 @@ class RobotNode:
             outcome, reason, last_f = self._cycles(clock)
         except _MasterBye as bye:
             outcome, reason = "completed", f"the master ended the session ({bye})"
+        except _NoMaster as exc:
+            outcome, reason = "error", str(exc)
         except NodeInterrupted as exc:
             outcome, reason = "interrupted", f"signal {exc}"
         except KeyboardInterrupt:
@@ -175,7 +177,7 @@ class RobotNode:
         while True:
             self._check_signal()
             if t_end is not None and time.monotonic() > t_end:
-                raise TimeoutError(f"no master within {self.wait_s:g} s")
+                raise _NoMaster(f"no master within {self.wait_s:g} s")
             self.transport.wait(0.1)
             arrival = self.transport.take_newest()
             self._control()
@@ -408,3 +410,7 @@ COMMAND_FIELDS = 3
 
 class _MasterBye(Exception):
     """The attached master sent BYE."""
+
+
+class _NoMaster(Exception):
+    """No master came within the wait."""

@@ -381,6 +381,9 @@ class MasterSession(Session):
         out = {"transport": self.transport.stats() if self.transport else {},
                "impairment": self.impairment.stats(), "robot": self.cfg.link.robot,
                "robot_bye": self.robot_bye,
+               "note": "x, v, f_applied, f_dis, f_ext_est, f_ext and the tracking metrics are "
+                       "the robot's values as received here (delayed by the backward path); "
+                       "rtt_true is the round trip measured from the echo",
                "link_rtt_samples": int(r.size)}
         if r.size:
             med, p99 = np.percentile(r, [50, 99])

@@ -1,5 +1,4 @@
-"""``hil``: run HIL sessions, check configs, list scenarios, plot recordings, run a servo or a
-robot node.
+"""``hil``: run HIL sessions, check configs, list scenarios, plot, run a servo or robot node.
 
 Exit codes: 0 completed, 3 safety stop, 2 bad input (message on stderr, no traceback),
 1 internal error, 130 interrupted (SIGINT or SIGTERM, at any moment).

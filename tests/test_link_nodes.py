@@ -23,6 +23,7 @@ from hil.link import protocol as P
 from hil.link.udp import UdpTransport
 
 HIL = str(Path(sys.executable).with_name("hil"))
+ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "thesis2-smith-right-delay"
 KEY = b"test-link-key-0123456789abcdef"
 TIMEOUT = 120
@@ -129,16 +130,21 @@ def test_master_killed_the_robot_disables_after_its_watchdog(tmp_path):
     assert w["cycles_without_command"] == 200
     assert w["tripped_cycle"] - w["last_command_cycle"] == 200
     rows = np.genfromtxt(tmp_path / "robot" / "robot.csv", delimiter=",", names=True)
-    # the force ramped to zero over the last cycles of the watchdog
-    assert rows["f_applied"][-1] == 0.0 or abs(rows["f_applied"][-1]) < abs(
-        rows["f_applied"][rows["command_age_cycles"] == 0][-1]) + 1e-12
+    # the force ramped down over the last cycles of the watchdog: the last cycle recorded
+    # lies inside the ramp, with at most (watchdog - its age) / ramp of the force limit
+    from hil.config import load_config
+
+    limit = load_config(str(ROOT / "configs" / "scenarios" / f"{SCENARIO}.yaml")
+                        ).safety.force_limit_N
+    n, ramp, age = rj["watchdog_cycles"], rj["ramp_cycles"], rows["command_age_cycles"][-1]
+    assert n - ramp <= age < n
+    assert abs(rows["f_applied"][-1]) <= limit * (n - age) / ramp + 1e-12
 
 
 def test_robot_node_on_the_virtual_servo(tmp_path):
     """Any drive backend at the robot node: the virtual servo over CANopen (in-process bus),
     at 2 ms (its Python CANopen path is too slow for 1 ms on a busy machine)."""
-    drive = Path(__file__).resolve().parents[1] / "configs" / "drives" / \
-        "virtual-servo-inprocess.yaml"
+    drive = ROOT / "configs" / "drives" / "virtual-servo-inprocess.yaml"
     robot, addr = start_robot(tmp_path / "robot", "--drive", str(drive), "--set",
                               "sample_time_s=0.002")
     m = subprocess.run(master_cmd(addr, tmp_path / "master", 1.0, "--set",

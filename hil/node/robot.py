@@ -256,14 +256,16 @@ class RobotNode:
         try:
             while True:
                 self._check_signal()
+                # the observers run once the arming is over (they start as in one process)
+                armed = not (flags & P.CMD_ARMING)
                 missed = clock.wait()
                 if missed:
                     drive.skip(missed)
-                    robot.gap += missed
+                    if armed:
+                        robot.gap += missed
                 k = clock.cycle
                 t = k * ts
                 fb = drive.sample()
-                armed = not (flags & P.CMD_ARMING)
                 if fb.fresh and armed:
                     robot.py_measure(fb.position_m)
                 elif armed:
@@ -309,7 +311,9 @@ class RobotNode:
                     robot.f_prev = f
                 else:
                     f = robot.py_actuate(u_d if math.isfinite(u_d) else 0.0, force_limit)
-                f *= scale
+                if scale < 1.0:
+                    f *= scale
+                    robot.f_prev = f  # the DOB sees the force applied
                 stop = self._safety(fb.position_m)
                 self._record(t, fb, f, u_d, applied_seq, stale)
                 if stop:

@@ -237,3 +237,22 @@ def test_bilateral_over_a_real_link_is_refused_in_one_line():
     with pytest.raises(ConfigError, match="bilateral scenario runs over the emulated link"):
         load_bilateral("configs/scenarios/bilateral5b-self-correcting-sine.yaml",
                        ["link.transport=udp"])
+
+
+def test_command_datagram_bytes_as_documented():
+    """The wire layout of docs/link-protocol.md §1 and §3.4, byte for byte (a COMMAND of
+    session 0x0102030405060708, seq 42, sent at 1.5 s, echoing 41 held 0.25 s, u = 2 N,
+    emulated delay 0.125 s, flag ARMING), its tag under KEY."""
+    data = P.pack(KEY, P.Kind.COMMAND, 0x0102030405060708, 42, 1.5, 41, 0.25, (2.0, 0.125, 1))
+    expected = bytes.fromhex(
+        "534c"  # magic "SL"
+        "01" "04"  # version 1, COMMAND
+        "0807060504030201"  # session
+        "2a00000000000000"  # seq 42
+        "000000000000f83f"  # send time 1.5 s
+        "2900000000000000"  # echo seq 41
+        "000000000000d03f"  # echo held 0.25 s
+        "0000000000000040" "000000000000c03f" "01000000"  # u 2 N, delay 0.125 s, flags
+        "c773183756abf9fc33f2309a57d1c148a507c347f3ea9cf76630017565bf68ee")  # HMAC-SHA256
+    assert data == expected
+    assert len(data) == P.HEADER.size + P.COMMAND.size + P.TAG_SIZE == 96

@@ -261,6 +261,10 @@ class Session:
                  drive: Drive | None = None, progress: bool = False, status: bool = False,
                  handle_signals: bool = False, drive_kwargs: dict | None = None,
                  clock=None) -> None:
+        if cfg.link.transport != "emulated":
+            raise ValueError(f"link.transport {cfg.link.transport}: this session runs the robot "
+                             f"side in this process; a real link runs as two nodes "
+                             f"(hil run as the master, hil robot at the drive)")
         self.cfg = cfg
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.drive = drive if drive is not None else open_drive(cfg, **(drive_kwargs or {}))

@@ -256,3 +256,14 @@ def test_command_datagram_bytes_as_documented():
         "c773183756abf9fc33f2309a57d1c148a507c347f3ea9cf76630017565bf68ee")  # HMAC-SHA256
     assert data == expected
     assert len(data) == P.HEADER.size + P.COMMAND.size + P.TAG_SIZE == 96
+
+
+def test_the_in_process_session_refuses_a_real_link():
+    from hil.config import load_config
+    from hil.session import Session
+
+    cfg = load_config("configs/scenarios/thesis2-smith-right-delay.yaml",
+                      ["link.transport=udp", "link.robot=udp://127.0.0.1:47000",
+                       "clock=realtime"])
+    with pytest.raises(ValueError, match="a real link runs as two nodes"):
+        Session(cfg)

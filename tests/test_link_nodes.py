@@ -221,10 +221,13 @@ def test_a_second_master_is_refused_in_one_line(tmp_path):
         wait_rows(tmp_path / "m1" / "samples.csv", first, robot)
         second = subprocess.run(master_cmd(addr, tmp_path / "m2", 5), capture_output=True,
                                 text=True, timeout=TIMEOUT)
+        first_alive = first.poll() is None
     finally:
         first.send_signal(signal.SIGINT)
         first.wait(timeout=TIMEOUT)
         finish(robot)
+    m1 = json.loads((tmp_path / "m1" / "run.json").read_text())
+    assert first_alive, f"the first session ended on its own: {m1['stop_reason']}"
     assert second.returncode == 1
     lines = [ln for ln in second.stderr.splitlines() if "error" in ln]
     assert len(lines) == 1 and "a master (127.0.0.1:" in lines[0] and "is attached" in lines[0]

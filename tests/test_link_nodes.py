@@ -127,11 +127,12 @@ def test_master_killed_the_robot_disables_after_its_watchdog(tmp_path):
     assert rj["outcome"] == "safety_stop"
     assert rj["stop_reason"].startswith("watchdog: no fresh authenticated command for 200 cycles")
     w = rj["watchdog"]
-    assert w["cycles_without_command"] == 200
-    assert w["tripped_cycle"] - w["last_command_cycle"] == 200
+    assert w["command_age_s"] >= 200 * rj["sample_time_s"]
+    assert w["tripped_cycle"] > w["last_command_cycle"]
     rows = np.genfromtxt(tmp_path / "robot" / "robot.csv", delimiter=",", names=True)
-    # the force ramped down over the last cycles of the watchdog: the last cycle recorded
+    # the force ramped down over the last periods of the watchdog: the last cycle recorded
     # lies inside the ramp, with at most (watchdog - its age) / ramp of the force limit
+    # (ages in periods since the last command's arrival)
     from hil.config import load_config
 
     limit = load_config(str(ROOT / "configs" / "scenarios" / f"{SCENARIO}.yaml")

@@ -11,10 +11,12 @@ Per cycle, in the in-process cycle's order (:mod:`hil._cycle`): sample the drive
 that just ended; take the newest authenticated command (through the impairment layer); the
 force for the next period (u_d + f_dis, clamped); the safety checks; the drive command.
 
-The watchdog: no fresh authenticated command for ``watchdog_cycles`` cycles and the session
-ends. The force holds the last command, then ramps to zero over the last RAMP cycles of the
-watchdog (a command arriving during the ramp resumes), and the drive is disabled at the
-watchdog's last cycle: exit 3 with the reason.
+The watchdog: no fresh authenticated command for ``watchdog_cycles`` periods (counted from the
+newest command's arrival, the kernel's receive stamp) and the session ends. The force holds
+the last command, then ramps to zero over the last RAMP periods of the watchdog (a command
+arriving during the ramp resumes), and the drive is disabled in the first cycle past it, so
+within the watchdog time and one period of the last command's arrival: exit 3 with the
+reason.
 """
 from __future__ import annotations
 
@@ -247,6 +249,8 @@ class RobotNode:
         u_d, applied_seq, flags = 0.0, -1, P.CMD_ARMING
         delivered_at, applied_emulated = math.nan, 0.0
         last_cmd_k = 0
+        last_cmd_t = self.first_command.arrival_s
+        watchdog_s = self.watchdog * ts
         f = 0.0
         k = 0
         stale_max = 0
@@ -284,6 +288,7 @@ class RobotNode:
                 for arr in pending:
                     if arr.datagram.kind == P.Kind.COMMAND:
                         last_cmd_k = k
+                        last_cmd_t = max(last_cmd_t, arr.arrival_s)
                         pay = cast(tuple, arr.datagram.payload)
                         delay = min(max(float(pay[1]), 0.0), hello[6]) \
                             if math.isfinite(pay[1]) else 0.0
@@ -295,17 +300,20 @@ class RobotNode:
                     applied_seq = int(row[0])
                     delivered_at = transport.clock()
                     applied_emulated = delivered_at - float(row[4])
-                stale = k - last_cmd_k
-                stale_max = max(stale_max, stale)
-                if stale >= self.watchdog:
+                # the command's age from its arrival (the kernel's stamp), so that the drive
+                # is disabled within the watchdog time and one period of the last command
+                age = transport.clock() - last_cmd_t
+                stale = age / ts
+                stale_max = max(stale_max, k - last_cmd_k)
+                if age >= watchdog_s:
                     drive.command(0.0)
-                    self.figures["watchdog"] = {"cycles_without_command": stale,
+                    self.figures["watchdog"] = {"command_age_s": age,
                                                 "last_command_cycle": last_cmd_k,
                                                 "tripped_cycle": k}
                     return "safety_stop", (
-                        f"watchdog: no fresh authenticated command for {stale} cycles "
-                        f"({stale * ts * 1e3:.0f} ms)"), 0.0
-                scale = min(1.0, (self.watchdog - stale) / self.ramp)
+                        f"watchdog: no fresh authenticated command for {self.watchdog} cycles "
+                        f"({watchdog_s * 1e3:.0f} ms)"), 0.0
+                scale = min(1.0, (watchdog_s - age) / (self.ramp * ts))
                 if not armed:
                     f = self.hold(fb.position_m)
                     robot.f_prev = f

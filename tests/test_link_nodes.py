@@ -403,3 +403,35 @@ def test_two_namespaces_joined_by_a_veth_pair(tmp_path):
     finally:
         for ns in created:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def test_hellos_with_bad_terms_are_refused(tmp_path):
+    """An authentic HELLO whose terms cannot be served (a NaN sample time, a loss probability
+    above 1, an unknown architecture) gets a REFUSE with the reason, and no session."""
+    robot, addr = start_robot(tmp_path / "robot", "--wait", "30")
+    m = ScriptedMaster(addr)
+    reasons = []
+    try:
+        for terms in ((P.Architecture.POSITION, float("nan"), 0.0, 1.0),
+                      (P.Architecture.POSITION, 0.001, 1.5, 1.0),
+                      (9, 0.001, 0.0, 1.0)):
+            arch, ts, loss, max_delay = terms
+            t_end = time.monotonic() + 30
+            got = None
+            while got is None and time.monotonic() < t_end:
+                m.t.send(P.Kind.HELLO, (arch, ts, P.new_nonce(), 0.0, loss, 0, max_delay, 50, 0))
+                m.t.wait(0.2)
+                m.t.take_newest()
+                while m.t.control:
+                    d = m.t.control.popleft().datagram
+                    got = d
+            assert got is not None
+            reasons.append((got.kind, got.payload))
+    finally:
+        robot.send_signal(signal.SIGINT)
+        finish(robot)
+        m.t.close()
+    assert [k for k, _ in reasons] == [P.Kind.REFUSE] * 3
+    assert "sample time nan ms" in reasons[0][1]
+    assert "forward impairment out of range" in reasons[1][1]
+    assert "architecture 9 unknown" in reasons[2][1]

@@ -36,7 +36,7 @@ import numpy as np
 from drivers.protocol.drive import Drive, DriveError
 from estimator_cy._control import RobotSide
 from hil.clock import RealtimeClock
-from hil.config import RunConfig
+from hil.config import MAX_SPAN_S, RunConfig
 from hil.link import protocol as P
 from hil.link.impair import STAMPS, Impairment
 from hil.link.udp import UdpTransport, check_address
@@ -216,9 +216,11 @@ class RobotNode:
             why = f"refused: architecture {arch} unknown (this node: {terms_text(self.ts)})"
         elif arch != P.Architecture.POSITION:
             why = f"refused: architecture {P.Architecture(arch).name.lower()} not served here"
-        elif abs(ts - self.ts) > SAMPLE_TIME_TOLERANCE * self.ts:
+        elif not abs(ts - self.ts) <= SAMPLE_TIME_TOLERANCE * self.ts:
             why = (f"refused: sample time {ts * 1e3:g} ms, this robot node runs at "
                    f"{self.ts * 1e3:g} ms")
+        else:
+            why = _impairment_terms(hello)
         if why:
             self.refused += 1
             log.warning("%s (from %s)", why, arr.source)
@@ -244,7 +246,8 @@ class RobotNode:
         ts, s, robot, drive, transport = self.ts, self.cfg.safety, self.robot, self.drive, \
             self.transport
         hello = a.hello
-        imp = Impairment(COMMAND_FIELDS, ts, hello[6], hello[3], hello[4], hello[5] * 2 + 1)
+        imp = Impairment(COMMAND_FIELDS, ts, hello[6], hello[3], hello[4],
+                         (hello[5] * 2 + 1) % (1 << 64))
         force_limit = s.force_limit_N
         u_d, applied_seq, flags = 0.0, -1, P.CMD_ARMING
         delivered_at, applied_emulated = math.nan, 0.0
@@ -418,6 +421,17 @@ class RobotNode:
 
 #: COMMAND payload fields kept by the impairment layer (u, emulated delay, flags)
 COMMAND_FIELDS = 3
+
+
+def _impairment_terms(hello: tuple) -> str:
+    """Why the forward impairment a HELLO asks for cannot be served ("" when it can): jitter
+    [s] and max delay [s] finite and within MAX_SPAN_S, loss in [0, 1)."""
+    jitter, loss, max_delay = hello[3], hello[4], hello[6]
+    if not (0.0 <= jitter <= MAX_SPAN_S and 0.0 < max_delay <= MAX_SPAN_S
+            and 0.0 <= loss < 1.0):
+        return (f"refused: forward impairment out of range (jitter {jitter:g} s, loss "
+                f"{loss:g}, max delay {max_delay:g} s)")
+    return ""
 
 
 class _MasterBye(Exception):

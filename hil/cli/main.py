@@ -1,4 +1,4 @@
-"""``hil``: run HIL sessions, check configs, list scenarios, plot recordings, run a servo.
+"""``hil``: run HIL sessions, check configs, list scenarios, plot, run a servo or robot node.
 
 Exit codes: 0 completed, 3 safety stop, 2 bad input (message on stderr, no traceback),
 1 internal error, 130 interrupted (SIGINT or SIGTERM, at any moment).
@@ -8,7 +8,8 @@ from __future__ import annotations
 import signal
 import sys
 
-VERBS = ("run", "check", "scenarios", "plot", "servo", "hub", "sweep", "probe", "identify")
+VERBS = ("run", "check", "scenarios", "plot", "servo", "hub", "sweep", "probe", "identify",
+         "robot")
 EXIT_INTERNAL = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130

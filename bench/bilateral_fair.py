@@ -32,7 +32,7 @@ import yaml
 
 from _common import ROOT
 
-from hil.bilateral import COMPENSATIONS
+from hil.bilateral import COMPENSATIONS, PASSIVE_COMPENSATIONS
 from hil.sweep.engines import ProcessPool, default_workers
 from hil.sweep.runner import run_sweep
 from hil.sweep.spec import load_spec
@@ -97,7 +97,8 @@ WITHIN = 1.2
 
 
 def methods() -> dict[str, dict]:
-    """Method name -> its overrides: every compensation of the code, and smith_echo."""
+    """Method name -> its overrides: every compensation of the code, and smith_echo (the
+    self-correcting Smith on the echo) where the code has no such compensation."""
     out: dict[str, dict] = {}
     for comp in COMPENSATIONS:
         o: dict = {"bilateral.compensation": comp}
@@ -106,7 +107,7 @@ def methods() -> dict[str, dict]:
         if comp == "smith_adaptive":
             o["bilateral.delay_source"] = "correlation"
         out[comp] = o
-    if "smith_adaptive" in COMPENSATIONS:
+    if "smith_echo" not in out and "smith_adaptive" in COMPENSATIONS:
         out["smith_echo"] = {"bilateral.compensation": "smith_adaptive",
                              "bilateral.delay_source": "echo"}
     return out
@@ -441,21 +442,25 @@ def main() -> int:
     try:
         for arch in archs:
             t_arch = time.perf_counter()
+            # the passivity methods are four-channel and position-force methods only
+            arch_meth = {m: o for m, o in meth.items() if not (
+                arch == "force" and o["bilateral.compensation"] in PASSIVE_COMPENSATIONS)}
+            arch_names = list(arch_meth)
             sw = Path(args.tables) if args.tables else out / "sweeps"
-            tune_spec = spec_file(sw / f"tune-{arch}.yaml", f"tune-{arch}", arch, meth,
+            tune_spec = spec_file(sw / f"tune-{arch}.yaml", f"tune-{arch}", arch, arch_meth,
                                   TUNING, args.quick, candidates(arch))
             sweep(tune_spec, sw / f"tune-{arch}", engine, not args.resume)
             chosen = pick(read(sw / f"tune-{arch}", arch), arch)
             cand = candidates(arch)
-            axis = {m: {**meth[m], **cand[chosen[m]["gains"]]} for m in names}
+            axis = {m: {**arch_meth[m], **cand[chosen[m]["gains"]]} for m in arch_names}
             grid = dict(EVALUATION, delays={UNDELAYED: {"kind": "constant", "delay_s": 0.0},
                                             **EVALUATION["delays"]})
             eval_spec = spec_file(sw / f"eval-{arch}.yaml", f"eval-{arch}", arch, axis, grid,
                                   args.quick)
             sweep(eval_spec, sw / f"eval-{arch}", engine, not args.resume)
             cells = evaluate(read(sw / f"eval-{arch}", arch), arch)
-            md += report(arch, chosen, cells, names) + [""]
-            png = heatmaps(arch, cells, names, out)
+            md += report(arch, chosen, cells, arch_names) + [""]
+            png = heatmaps(arch, cells, arch_names, out)
             md += [f"![{arch}]({png.name})", ""]
             results["architectures"][arch] = {
                 "chosen": chosen,

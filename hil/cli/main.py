@@ -1,10 +1,13 @@
 """``hil``: run HIL sessions, check configs, list scenarios, plot recordings, run a servo.
 
 Exit codes: 0 completed, 3 safety stop, 2 bad input (message on stderr, no traceback),
-1 internal error, 130 interrupted (SIGINT or SIGTERM, at any moment).
+1 internal error, 130 interrupted (SIGINT or SIGTERM, at any moment). A reader of stdout or
+stderr that goes away (``hil run ... | head``) changes none of them: what was left to print is
+dropped, the session and its plots finish as they would have.
 """
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -30,7 +33,52 @@ def build_parser():
     return p
 
 
+class _PipeSafe:
+    """A text stream whose reader may go away: on the first ``BrokenPipeError`` its file
+    descriptor is pointed at /dev/null (so the interpreter's own flush at exit is quiet too)
+    and the rest of the output is dropped."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+
+    def _drop(self) -> None:
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, self._stream.fileno())
+            os.close(null)
+        except (OSError, ValueError):
+            pass
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._drop()
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._drop()
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
+def _guard_pipes() -> None:
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        if stream is not None and not isinstance(stream, _PipeSafe):
+            try:
+                stream.fileno()
+            except (OSError, ValueError, AttributeError):
+                continue  # not a real file (pytest's capture): nothing to guard
+            setattr(sys, name, _PipeSafe(stream))
+
+
 def main(argv: list[str] | None = None) -> int:
+    _guard_pipes()
     # SIGTERM ends the process as Ctrl-C does (exit 130, drive disabled, recording closed),
     # from the first line on; the heavy imports come after, so an early signal is clean too
     signal.signal(signal.SIGTERM, _terminate_as_interrupt)

@@ -9,7 +9,7 @@ DEMO_OUT ?= runs/demo
 DEMO_SCENARIO ?= thesis7-self-correcting-sine
 DEMO_DRIVE ?= configs/drives/virtual-servo-inprocess.yaml
 
-.PHONY: install build demo test test-fast lint typecheck bench clean matrix
+.PHONY: install build build-strict demo test test-fast lint typecheck bench clean matrix
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +27,16 @@ $(BUILT): $(INSTALLED) $(PYX) $(wildcard */*.pxd) $(wildcard */*.h)
 
 install: $(INSTALLED)
 build: $(BUILT)
+
+# Every kernel compiled afresh (out of tree: the in-place build is left alone) with the C
+# diagnostics that GCC 14 and later turn into errors (Debian 13, Ubuntu 24.04, Fedora 40), so
+# a build that passes here passes there.
+STRICT_CFLAGS := -Werror=incompatible-pointer-types -Werror=int-conversion \
+	-Werror=implicit-function-declaration -Werror=implicit-int
+build-strict: $(INSTALLED)
+	rm -rf build/strict
+	CFLAGS="$(STRICT_CFLAGS)" $(BIN)/python setup.py --quiet build_ext --force \
+	    --build-temp build/strict/tmp --build-lib build/strict/lib
 
 demo: build
 	$(BIN)/hil run $(DEMO_SCENARIO) --drive $(DEMO_DRIVE) --out $(DEMO_OUT) --force

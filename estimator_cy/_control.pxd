@@ -1,4 +1,5 @@
 # Per-sample controller kernels, shared with hil._cycle by cimport.
+from libc.stdint cimport uint64_t
 
 cpdef enum ControllerKind:
     # MasterSide.kind; hil.session maps the config's names through KINDS
@@ -32,7 +33,7 @@ cdef class MasterSide:
     cdef public double u, u_prev, u_prev2
     cdef public double x_pred, v_pred, d_cdob, u_f, y_f
     cdef public double dither_std, dither
-    cdef unsigned long long rng
+    cdef uint64_t rng  # the state of estimator_cy._rng's splitmix64, as it declares it
     cdef public double drift_a, dv_est
     cdef public double hp_a, hx1, hx2, hv1, hv2
     cdef public bint u_finite

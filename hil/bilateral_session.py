@@ -76,18 +76,22 @@ def _estimator(loaded: bl.LoadedBilateral):
     return make_delay_estimator(replace(loaded.master, estimator=cfg.estimator))
 
 
-def open_axes(loaded: bl.LoadedBilateral) -> tuple:
+def open_axes(loaded: bl.LoadedBilateral, can_logs: dict[str, str] | None = None) -> tuple:
     """The (master, slave) drives the two files name, not yet open. Two CANopen drives whose
     ``drive.bus`` sections are equal share one bus (:class:`drivers.canopen_network.
-    SharedCanopenBus`: one python-can bus, one canopen Network, one SYNC per cycle)."""
+    SharedCanopenBus`: one python-can bus, one canopen Network, one SYNC per cycle).
+    ``can_logs``: a CAN log file per role (CANopen drives only; on a shared bus each drive's
+    log holds its own frames and every SYNC)."""
     bm, bs = loaded.master.drive, loaded.slave.drive
+    logs = can_logs or {}
+    kw = {role: ({"can_log": logs[role]} if role in logs else {}) for role in ROLES}
     if bm.kind == bs.kind == "canopen" and bm.bus == bs.bus:
         from drivers.canopen_network import SharedCanopenBus
 
         shared = SharedCanopenBus(bm.bus)
-        return (open_drive(loaded.master, network=shared),
-                open_drive(loaded.slave, network=shared))
-    return open_drive(loaded.master), open_drive(loaded.slave)
+        return (open_drive(loaded.master, network=shared, **kw["master"]),
+                open_drive(loaded.slave, network=shared, **kw["slave"]))
+    return open_drive(loaded.master, **kw["master"]), open_drive(loaded.slave, **kw["slave"])
 
 
 def build_loop(loaded: bl.LoadedBilateral, drives: tuple | None = None) -> tuple:

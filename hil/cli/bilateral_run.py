@@ -41,20 +41,38 @@ def maybe_check(args) -> int | None:
     return 0
 
 
+def can_logs(loaded, path: str) -> dict[str, str]:
+    """``--can-log FILE`` of a bilateral run: one log per CANopen drive, FILE with the role
+    before its format suffix (``frames.asc`` -> ``frames.master.asc``, ``frames.slave.asc``)."""
+    from hil.cli.run import check_can_log
+
+    kinds = {"master": loaded.master.drive.kind, "slave": loaded.slave.drive.kind}
+    roles = [r for r, k in kinds.items() if k == "canopen"]
+    if not roles:
+        raise BadInput(f"--can-log: logs the frames of CANopen drives; this scenario has none "
+                       f"(master: {kinds['master']}, slave: {kinds['slave']})")
+    p = Path(path)
+    suffix = "".join(p.suffixes[-2:]) if p.suffix.lower() == ".gz" else p.suffix
+    stem = p.name[:len(p.name) - len(suffix)] if suffix else p.name
+    logs = {r: str(p.with_name(f"{stem}.{r}{suffix}")) for r in roles}
+    for log in logs.values():
+        check_can_log(log)
+    return logs
+
+
 def maybe_run(args) -> int | None:
     """Run a bilateral scenario and return the exit code; None when it is not one."""
     loaded = _load_if_bilateral(args)
     if loaded is None:
         return None
-    from hil.bilateral_session import plot_bilateral, run_bilateral
+    from hil.bilateral_session import open_axes, plot_bilateral, run_bilateral
     from hil.cli.run import default_out, prepare_out
 
-    if getattr(args, "can_log", None):
-        raise BadInput("--can-log needs a canopen drive")
+    logs = can_logs(loaded, args.can_log) if getattr(args, "can_log", None) else {}
     out = Path(args.out) if args.out else default_out(loaded.name)
     prepare_out(out, args.force)
     try:
-        res = run_bilateral(loaded, out, handle_signals=True)
+        res = run_bilateral(loaded, out, drives=open_axes(loaded, logs), handle_signals=True)
     except (ValueError, OSError) as exc:  # a drive that cannot be built (its port, ...)
         raise BadInput(str(exc)) from None
     m = res.summary["metrics"]
@@ -84,6 +102,8 @@ def maybe_run(args) -> int | None:
               f"missed cycles {t['missed_cycles']}")
     print(f"  recording: {out / 'samples.csv'}")
     print(f"  summary:   {out / 'run.json'}")
+    for role, log in logs.items():
+        print(f"  CAN log:   {log} ({role})")
     if loaded.cfg.recording.plots and not args.no_plots and res.rec.size:
         files = plot_bilateral(out)
         print("  plots:     " + "\n             ".join(str(f) for f in files))

@@ -23,19 +23,30 @@ def register(sub) -> None:
                    help="use the drive (and plant) of this YAML instead of the scenario's")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock")
     p.add_argument("--can-log", metavar="FILE",
-                   help="log CAN frames (" + " ".join(sorted(can_log_suffixes())) + ", or .gz)")
+                   help="log the CAN frames of a canopen drive (" + " ".join(sorted(can_log_suffixes()))
+                   + ", or .gz); a bilateral run writes one per CANopen drive, "
+                     "FILE with .master/.slave before its suffix")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
+#: writers of python-can that need a package of their own: (suffix, module)
+_WRITER_NEEDS = ((".mf4", "asammdf"),)
+
+
 def can_log_suffixes() -> set[str]:
-    """File suffixes python-can's ``can.Logger`` writes."""
+    """File suffixes python-can's ``can.Logger`` writes here (a writer whose package is not
+    installed, as .mf4 without asammdf, left out)."""
+    import importlib.util
+
     try:
         from can.io.logger import MESSAGE_WRITERS
     except ImportError:  # python-can without the table: the formats it always had
         return {".asc", ".blf", ".csv", ".db", ".log", ".trc", ".txt"}
-    return set(MESSAGE_WRITERS)
+    missing = {suffix for suffix, module in _WRITER_NEEDS
+               if importlib.util.find_spec(module) is None}
+    return set(MESSAGE_WRITERS) - missing
 
 
 def default_out(name: str) -> Path:
@@ -85,6 +96,23 @@ def check_can_log(path: str) -> None:
         raise BadInput(f"--can-log {path}: directory {parent} does not exist")
     if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise BadInput(f"--can-log {path}: not writable")
+    _try_writer(path, fmt + (".gz" if suffixes[-1:] == [".gz"] else ""))
+
+
+def _try_writer(path: str, suffix: str) -> None:
+    """Open and stop python-can's writer for ``suffix`` on a scratch file, so that a format
+    it cannot write here is refused before any session opens (not after, with an empty
+    recording)."""
+    import tempfile
+
+    import can
+
+    with tempfile.TemporaryDirectory(prefix="hil-can-log-") as tmp:
+        try:
+            can.Logger(str(Path(tmp) / f"probe{suffix}")).stop()
+        except Exception as exc:  # noqa: BLE001 (any refusal of the writer is the user's to see)
+            raise BadInput(f"--can-log {path}: python-can cannot write {suffix} here: "
+                           f"{exc}") from None
 
 
 def run(args) -> int:
@@ -100,7 +128,8 @@ def run(args) -> int:
     kwargs = {}
     if args.can_log:
         if cfg.drive.kind != "canopen":
-            raise BadInput("--can-log needs a canopen drive")
+            raise BadInput(f"--can-log: logs the frames of a canopen drive; this drive is "
+                           f"{cfg.drive.kind}")
         check_can_log(args.can_log)
         kwargs["can_log"] = args.can_log
     prepare_out(out, args.force)

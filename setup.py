@@ -2,6 +2,10 @@
 
 Portable flags only (``-O3``, no CPU-specific instruction sets), so the built extensions run
 on any x86-64 or ARM CPU of their platform.
+
+The built-in configs (the top-level ``configs/``: scenarios, drives, traces, sweeps) go into
+the wheel as ``hil/configs/`` (``hil.scenarios.configs_dir`` finds them there, or in the
+checkout beside the packages).
 """
 import glob
 import os
@@ -9,6 +13,23 @@ import os
 import numpy
 from Cython.Build import cythonize
 from setuptools import Extension, setup
+from setuptools.command.build_py import build_py
+
+CONFIGS = "configs"
+
+
+class BuildPyWithConfigs(build_py):
+    """build_py that also copies ``configs/`` into the built ``hil`` package."""
+
+    def run(self):
+        super().run()
+        if self.editable_mode:
+            return  # an editable install reads the checkout's configs/
+        for src in sorted(glob.glob(os.path.join(CONFIGS, "**", "*"), recursive=True)):
+            if os.path.isfile(src):
+                dst = os.path.join(self.build_lib, "hil", src)
+                self.mkpath(os.path.dirname(dst))
+                self.copy_file(src, dst)
 
 PACKAGES = ("hil", "drivers", "estimator_cy", "virtual_servo")
 compile_args = ["-O3"]
@@ -28,6 +49,7 @@ for pkg in PACKAGES:
         )
 
 setup(
+    cmdclass={"build_py": BuildPyWithConfigs},
     ext_modules=cythonize(
         extensions,
         language_level=3,

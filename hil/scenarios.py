@@ -1,4 +1,4 @@
-"""Built-in scenarios: the YAML files in ``configs/scenarios/``."""
+"""Built-in scenarios: the YAML files in ``configs/scenarios/`` (see :func:`configs_dir`)."""
 from __future__ import annotations
 
 import os
@@ -8,10 +8,17 @@ from hil.yamlsource import SourceError, load_yaml_file
 
 
 def configs_dir() -> Path:
-    """The configs folder: ``$SMITH_HIL_CONFIGS`` or the one beside the installed packages."""
+    """The configs folder: ``$SMITH_HIL_CONFIGS``; else the one installed with the package
+    (``hil/configs/`` in a wheel); else the checkout's top-level ``configs/`` (an editable
+    install, or the source tree on ``sys.path``)."""
     env = os.environ.get("SMITH_HIL_CONFIGS")
     if env:
         return Path(env)
+    from importlib.resources import files
+
+    packaged = Path(str(files("hil") / "configs"))
+    if packaged.is_dir():
+        return packaged
     return Path(__file__).resolve().parent.parent / "configs"
 
 

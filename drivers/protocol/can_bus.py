@@ -35,12 +35,42 @@ def open_bus(bus_cfg) -> can.BusABC:
     if bus_cfg.interface == "socketcand":
         opts.setdefault("tcp_tune", True)
         tame_socketcand_log()
+        check_reachable(bus_cfg)
     try:
         return can.Bus(interface=bus_cfg.interface, channel=bus_cfg.channel,
                        bitrate=bus_cfg.bitrate, **opts)
     except (can.CanError, OSError, TimeoutError, ValueError, ImportError) as exc:
         raise DriveTimeout(f"cannot open CAN bus {bus_description(bus_cfg)}: "
                            f"{type(exc).__name__}: {exc}") from exc
+
+
+#: how long :func:`check_reachable` waits for the TCP connection [s]
+REACH_TIMEOUT_S = 2.0
+
+#: what to do when no socketcand server answers (the usual one is the virtual servo's hub)
+HUB_HINT = ("start the virtual servo and its hub first, in another terminal: "
+            "`hil servo DRIVE.yaml --hub` (or a socketcand server there)")
+
+
+def check_reachable(bus_cfg) -> None:
+    """For a socketcand bus: one TCP connection to its ``host:port``, closed at once;
+    :class:`DriveTimeout` with :data:`HUB_HINT` when nothing accepts it (python-can's own
+    client would retry for 10 s, logging a warning per try). Other interfaces: nothing."""
+    if bus_cfg.interface != "socketcand":
+        return
+    opts = dict(bus_cfg.options)
+    host, port = opts.get("host"), opts.get("port")
+    if host is None or port is None:
+        return  # python-can says what is missing
+    try:
+        with socket.create_connection((str(host), int(port)), timeout=REACH_TIMEOUT_S):
+            pass
+    except (OSError, ValueError) as exc:
+        why = ("connection refused" if isinstance(exc, ConnectionRefusedError)
+               else "no answer" if isinstance(exc, TimeoutError)
+               else f"{type(exc).__name__}: {exc}")
+        raise DriveTimeout(f"no CAN hub at {host}:{port} ({why}) for bus "
+                           f"{bus_description(bus_cfg)}; {HUB_HINT}") from None
 
 
 def bus_description(bus_cfg) -> str:
@@ -111,12 +141,18 @@ def recv_before(bus: can.BusABC, deadline: float) -> can.Message | None:
 
 
 class _SocketcandLogFilter(logging.Filter):
+    _connect_failures = 0
+
     def filter(self, record: logging.LogRecord) -> bool:
         msg = record.msg
         if not isinstance(msg, str):
             return True
         if msg.startswith("Got incomplete message"):
             return False
+        if msg.startswith("Failed to connect to server"):
+            # python-can's client retries without pause for 10 s: the first try's is told
+            self._connect_failures += 1
+            return self._connect_failures == 1
         cut = msg.find("Traceback (most recent call last)")
         if cut != -1:
             record.msg = msg[:cut].rstrip()
@@ -134,5 +170,5 @@ def tame_socketcand_log() -> None:
         lg.addFilter(_FILTER)
 
 
-__all__ = ["TRANSPORT_ERRORS", "batches_writes", "bus_description", "connection_closed",
-           "describe_error", "open_bus", "recv_before", "send_batch", "tame_socketcand_log"]
+__all__ = ["HUB_HINT", "TRANSPORT_ERRORS", "batches_writes", "bus_description", "check_reachable",
+           "connection_closed", "describe_error", "open_bus", "recv_before", "send_batch", "tame_socketcand_log"]

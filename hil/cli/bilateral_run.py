@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hil.cli.common import BadInput, session_exit
+from hil.cli.common import BadInput, check_buses, session_exit
 from hil.config import ConfigError
 from hil.scenarios import resolve
 
@@ -41,6 +41,14 @@ def maybe_check(args) -> int | None:
     return 0
 
 
+def _drive_file(loaded, role: str) -> str:
+    """The drive file of ``role`` as the scenario names it (relative to the scenario's
+    folder), for messages."""
+    raw = str(getattr(loaded.cfg.drives, role))
+    p = Path(raw)
+    return str(p if p.is_absolute() or not loaded.source else Path(loaded.source).parent / p)
+
+
 def can_logs(loaded, path: str) -> dict[str, str]:
     """``--can-log FILE`` of a bilateral run: one log per CANopen drive, FILE with the role
     before its format suffix (``frames.asc`` -> ``frames.master.asc``, ``frames.slave.asc``)."""
@@ -70,6 +78,8 @@ def maybe_run(args) -> int | None:
 
     logs = can_logs(loaded, args.can_log) if getattr(args, "can_log", None) else {}
     out = Path(args.out) if args.out else default_out(loaded.name)
+    check_buses({f"drives.{role}": (getattr(loaded, role).drive,
+                                    _drive_file(loaded, role)) for role in ("master", "slave")})
     prepare_out(out, args.force)
     try:
         res = run_bilateral(loaded, out, drives=open_axes(loaded, logs), handle_signals=True)

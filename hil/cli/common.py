@@ -39,6 +39,23 @@ def load(args: argparse.Namespace, extra: list[str] | None = None,
         raise BadInput(str(exc)) from None
 
 
+def check_buses(drives: dict[str, tuple[object, str | None]]) -> None:
+    """Before anything is written: each CAN hub the drives need answers (BadInput naming the
+    hub and how to start it otherwise). ``drives``: {what: (drive section, drive file or
+    None)}."""
+    from drivers.protocol.can_bus import check_reachable
+    from drivers.protocol.drive import DriveTimeout
+
+    for what, (drive, drive_file) in drives.items():
+        if getattr(drive, "kind", None) != "canopen":
+            continue
+        try:
+            check_reachable(drive.bus)  # type: ignore[attr-defined]
+        except DriveTimeout as exc:
+            text = str(exc).replace("DRIVE.yaml", drive_file) if drive_file else str(exc)
+            raise BadInput(f"{what}: {text}") from None
+
+
 def session_exit(verb: str, outcome: str, stop_reason: str, exit_code: int) -> int:
     """The CLI exit code of a finished session (an error also said on stderr)."""
     if outcome == "error":

@@ -27,5 +27,6 @@ def run(args) -> int:
     drive = open_drive(cfg)
     assert isinstance(drive, Cia402Drive)
     rep = probe(drive, pdo_mode=getattr(cfg.drive, "pdo", "keep"))
-    print(rep.text())
+    # the hint of an unreachable hub (drivers.protocol.can_bus.HUB_HINT) with this file's name
+    print(rep.text().replace("hil servo DRIVE.yaml", f"hil servo {args.config}"))
     return EXIT_OK if rep.runnable else EXIT_SAFETY

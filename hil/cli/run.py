@@ -5,7 +5,7 @@ import os
 import time
 from pathlib import Path
 
-from hil.cli.common import BadInput, add_config_args, load, session_exit
+from hil.cli.common import BadInput, add_config_args, check_buses, load, session_exit
 
 #: what a recording directory holds; ``--force`` removes exactly these before a new run
 RECORDING_FILES = ("samples.csv", "diagnostics.csv", "samples.parquet", "diagnostics.parquet",
@@ -132,6 +132,7 @@ def run(args) -> int:
                            f"{cfg.drive.kind}")
         check_can_log(args.can_log)
         kwargs["can_log"] = args.can_log
+    check_buses({"drive": (cfg.drive, args.drive)})
     prepare_out(out, args.force)
     try:
         session = Session(cfg, out_dir=out, progress=not args.quiet,

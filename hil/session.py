@@ -200,6 +200,8 @@ def arm(drives: Mapping[str, tuple[Drive, Callable[[float], float]]], rt: Any, t
     its hold force (a function of its position [m]), until all of them have answered
     ``rt.arming_cycles`` consecutive cycles in time (fresh feedback from each, the exchanges
     together within 80 % of the period ``ts`` [s]) or ``rt.arming_timeout_s`` has passed.
+    ``check_signal`` (raising when a stop was asked for) runs before each wait, after it, and
+    between each drive's sample and its command, so no hold force follows a signal.
     A deadline this process missed counts neither for nor against the drives; with
     ``skip_missed`` the drives are told of the gap (``drive.skip``). ``failure(role, exc)``
     turns an exception of one drive into the one raised.
@@ -218,6 +220,9 @@ def arm(drives: Mapping[str, tuple[Drive, Callable[[float], float]]], rt: Any, t
     while i < budget and consecutive < needed:
         check_signal()
         missed = clock.wait()
+        # a signal that came during the wait: before the sample, which sends the last hold
+        # force batched with its SYNC
+        check_signal()
         if missed:
             host_missed += missed
             if skip_missed:
@@ -228,6 +233,14 @@ def arm(drives: Mapping[str, tuple[Drive, Callable[[float], float]]], rt: Any, t
         for role, (d, hold) in drives.items():
             try:
                 fb = d.sample()
+            except Exception as exc:
+                if failure is None:
+                    raise
+                raise failure(role, exc) from exc
+            # a signal seen during the exchange (its exception perhaps taken by the transport's
+            # library): no further hold force, not even one batched with the next SYNC
+            check_signal()
+            try:
                 d.command(hold(fb.position_m))
             except Exception as exc:
                 if failure is None:

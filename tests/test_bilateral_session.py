@@ -682,3 +682,28 @@ def test_hil_plot_of_a_bilateral_recording(tmp_path, capsys):
     assert main(["plot", str(tmp_path)]) == 0
     assert (tmp_path / "bilateral.png").is_file()
     assert "bilateral.png" in capsys.readouterr().out
+
+
+def _signal_swallowed() -> None:
+    """SIGINT whose exception a library swallowed (an ``except BaseException`` around a
+    socket call): the session's handler has seen the signal, nothing propagates."""
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # delivered by now
+    except BaseException:  # noqa: BLE001 (the point of the test)
+        pass
+
+
+def test_signal_seen_inside_an_arming_sample_sends_no_further_hold_force(tmp_path):
+    """Issue 21 E9: the signal is checked after each sample, before its hold force is
+    commanded (or batched with the next SYNC): the slave sampled 6 times, commanded 5."""
+    log: list = []
+    loaded = loaded_of("clock=realtime", "realtime.arming_cycles=1000",
+                       "realtime.arming_timeout_s=10", "realtime.arming_force=zero")
+    dm, ds = pair(loaded, log, master={"kind": "scripted"}, slave={"kind": "scripted"})
+    ds.hooks[5] = _signal_swallowed
+    res = run_bilateral(loaded, tmp_path, drives=(dm, ds), handle_signals=True)
+    assert res.outcome == "interrupted" and res.stop_reason == "signal SIGINT"
+    assert ds.samples == 6 and ds.commands == 5, (ds.samples, ds.commands)
+    assert dm.commands == 6  # its sixth hold force went out before the signal came
+    assert_both_stopped(dm, ds, log)

@@ -95,8 +95,9 @@ class OperatorConfig:
     push: Optional[OperatorPoint] = None  # noqa: UP045 (the loader reads typing.Union)
     hold: Optional[OperatorPoint] = None  # noqa: UP045 (the loader reads typing.Union)
     release: Optional[OperatorPoint] = None  # noqa: UP045 (the loader reads typing.Union)
-    hand_stiffness_N_per_m: float = num(300.0, 0.0, unit="N/m", doc="Kh")
-    hand_damping_Ns_per_m: float = num(10.0, 0.0, unit="N s/m", doc="Bh")
+    # a human arm's endpoint stiffness is at most a few kN/m: 1e5 leaves two decades
+    hand_stiffness_N_per_m: float = num(300.0, 0.0, 1e5, unit="N/m", doc="Kh")
+    hand_damping_Ns_per_m: float = num(10.0, 0.0, 1e4, unit="N s/m", doc="Bh")
 
 
 @dataclass(frozen=True)
@@ -121,7 +122,7 @@ class BilateralControllerConfig:
     mass_kg: float = num(0.5, 0.0, lo_open=True, unit="kg", doc="nominal mass Mn")
     kp: float = num(900.0, 0.0, unit="1/s^2")
     kv: float = num(60.0, 0.0, unit="1/s")
-    kf: float = num(1.0, 0.0, doc="force gain (dimensionless)")
+    kf: float = num(1.0, 0.0, 1e3, doc="force gain (dimensionless)")
     master_damping_1_s: float = num(0.0, 0.0, unit="1/s", doc="position_force: local damping")
     force_damping_1_s: float = num(40.0, 0.0, unit="1/s", doc="force control: Kd")
     cdob_cutoff_rad_s: float = num(100.0, 0.0, lo_open=True, unit="rad/s")
@@ -220,8 +221,11 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
     if any(b < a for a, b in itertools.pairwise(times)):
         raise ConfigError("the phases' t_s must not decrease (approach, contact, push, hold, "
                           "release)", "operator", _origin_for(data, "operator"))
-    # the link and the estimator are checked as a single-axis run's (on the master's axis)
+    _check_bilateral(cfg, data)
+    # the link and the estimator are checked as a single-axis run's (on the master's axis,
+    # whose Smith history is the scenario's bilateral.history_s)
     shared = {k: data[k] for k in ("link", "estimator") if k in data}
+    shared["controller"] = {"history_s": cfg.bilateral.history_s}
     axes = [_axis_config(cfg, role, path.parent, _origin_for(data, f"drives.{role}"),
                          shared if role == "master" else {})
             for role in ("master", "slave")]
@@ -232,6 +236,21 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
         raise ConfigError("longer than the run", "estimator.window_s",
                           _origin_for(data, "estimator"))
     return LoadedBilateral(cfg, axes[0], axes[1], str(path))
+
+
+def _check_bilateral(cfg: BilateralConfig, data: dict) -> None:
+    """What the ranges of single keys cannot say: the cut-off below the Nyquist rate, the
+    estimator's lag range within the Smith history (both named by their own keys)."""
+    b, ts = cfg.bilateral, cfg.sample_time_s
+    nyquist = math.pi / ts
+    if b.cdob_cutoff_rad_s >= nyquist:
+        raise ConfigError(f"cutoff {b.cdob_cutoff_rad_s:g} rad/s is at or above the Nyquist "
+                          f"rate pi/Ts = {nyquist:.1f} rad/s", "bilateral.cdob_cutoff_rad_s",
+                          _origin_for(data, "bilateral.cdob_cutoff_rad_s"))
+    if cfg.estimator.max_lag_s > b.history_s:
+        raise ConfigError(f"exceeds bilateral.history_s ({b.history_s:g} s), the Smith "
+                          f"model history the estimate is read from", "estimator.max_lag_s",
+                          _origin_for(data, "estimator.max_lag_s"))
 
 
 def _axis_config(cfg: BilateralConfig, role: str, base: Path, origin: Origin | None,

@@ -83,8 +83,9 @@ class ContactConfig:
 
     enabled: bool = False
     position_m: float = num(0.008, unit="m", doc="surface position")
-    stiffness_N_per_m: float = num(2000.0, 0.0, unit="N/m")
-    damping_Ns_per_m: float = num(20.0, 0.0, unit="N s/m")
+    # stiffer than a steel block at the motor's scale (1e8-1e9 N/m) is not a physical object
+    stiffness_N_per_m: float = num(2000.0, 0.0, 1e9, unit="N/m")
+    damping_Ns_per_m: float = num(20.0, 0.0, 1e6, unit="N s/m")
     side: int = num(1, -1, 1, doc="+1: resists motion beyond the surface in +x; -1: in -x")
 
 

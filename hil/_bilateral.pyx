@@ -192,7 +192,7 @@ def run_cycles(loop, should_stop):
                 break
             if not (m_lo <= x_m <= m_hi) or not (s_lo <= x_s <= s_hi):
                 outcome, reason = "safety_stop", (
-                    f"position limit: x_m {x_m:.4f} m, x_s {x_s:.4f} m at t {t:.3f} s")
+                    f"position limit: x_m {x_m:.4g} m, x_s {x_s:.4g} m at t {t:.3f} s")
                 break
             rm.measure(x_m)
             rs.measure(x_s)

@@ -217,11 +217,11 @@ def run_identification(drive: Drive, *, sample_time_s: float, mass_guess_kg: flo
             if stale >= watchdog_cycles:
                 raise _Stop(f"watchdog: no fresh feedback for {stale} cycles")
             if not (min_position_m <= x <= max_position_m):
-                raise _Stop(f"soft limit: position {x:.6f} m outside [{min_position_m:g}, "
+                raise _Stop(f"soft limit: position {x:.6g} m outside [{min_position_m:g}, "
                             f"{max_position_m:g}] m")
             xr = plan["x_ref"][k]
             if abs(xr - x) > opts.following_error_m:
-                raise _Stop(f"following error {abs(xr - x):.4f} m above "
+                raise _Stop(f"following error {abs(xr - x):.4g} m above "
                             f"{opts.following_error_m:g} m")
             v_est += alpha * ((x - x_prev) / ts - v_est)
             x_prev = x

@@ -503,8 +503,8 @@ class Session:
             if core.stopped:
                 reason = STOP_REASONS.get(core.stop_code, "safety")
                 if core.stop_code == STOP_POSITION:
-                    reason += (f": x = {fb.position_m:.4g} m outside [{cfg.safety.min_position_m}, "
-                               f"{cfg.safety.max_position_m}] m")
+                    reason += (f": x = {fb.position_m:.4g} m outside [{cfg.safety.min_position_m:g}, "
+                               f"{cfg.safety.max_position_m:g}] m")
                 return "safety_stop", reason
             if k - loop.flushed >= flush_every or ((k & 255) == 0 and (
                     time.monotonic() - recorder.last_flush_wall) > cfg.recording.flush_interval_s):
@@ -542,8 +542,8 @@ class Session:
                 reason = STOP_REASONS.get(core.stop_code, "safety")
                 if core.stop_code == STOP_POSITION:
                     x = drive.last_feedback.position_m
-                    reason += (f": x = {x:.4g} m outside [{cfg.safety.min_position_m}, "
-                               f"{cfg.safety.max_position_m}] m")
+                    reason += (f": x = {x:.4g} m outside [{cfg.safety.min_position_m:g}, "
+                               f"{cfg.safety.max_position_m:g}] m")
                 return "safety_stop", reason
             recorder.append(rec, loop.flushed, k)
             loop.flushed = k

@@ -707,3 +707,25 @@ def test_signal_seen_inside_an_arming_sample_sends_no_further_hold_force(tmp_pat
     assert ds.samples == 6 and ds.commands == 5, (ds.samples, ds.commands)
     assert dm.commands == 6  # its sixth hold force went out before the signal came
     assert_both_stopped(dm, ds, log)
+
+
+class _FarAway(Logged):
+    """A drive whose position reads 1e300 m from its fourth sample on."""
+
+    def _sample(self):
+        fb = super()._sample()
+        if self.samples > 3:
+            fb = Feedback(**{k: getattr(fb, k) for k in Feedback.__slots__})
+            fb.position_m = 1e300
+        return fb
+
+
+def test_position_stop_reason_prints_numbers_briefly(tmp_path):
+    """Issue 21 nit: a stop reason with a 300-digit position; numbers in messages as %g."""
+    log: list = []
+    loaded = loaded_of()
+    dm = Logged(loaded.master, "master", log)
+    ds = _FarAway(loaded.slave, "slave", log)
+    res = run_bilateral(loaded, tmp_path, drives=(dm, ds))
+    assert res.outcome == "safety_stop" and "position limit" in res.stop_reason
+    assert "x_s 1e+300 m" in res.stop_reason and len(res.stop_reason) < 120, res.stop_reason

@@ -453,7 +453,10 @@ def _summary(loaded: bl.LoadedBilateral, loop: Any, rec: np.ndarray, outcome: st
                               "stale_cycles_after_host_stall":
                                   {r: w.watch.stale_host_total for r, w in watched.items()}}
     if clock is not None and hasattr(clock, "summary"):
-        timing.update({k: v for k, v in clock.summary().items() if k != "missed_cycles"})
+        cs = clock.summary()
+        if not cs.get("cycles"):  # no cycle on the wall clock (refused in arming): no lateness
+            cs.update({k: None for k in cs if k.startswith("lateness_")})
+        timing.update({k: v for k, v in cs.items() if k != "missed_cycles"})
     stats = {}
     for role, w in watched.items():
         try:

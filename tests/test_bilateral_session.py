@@ -410,6 +410,10 @@ def test_arming_refuses_drives_that_cannot_keep_the_period(tmp_path):
     meta = run_json(tmp_path)
     assert meta["arming"]["passed"] is False and meta["arming"]["fastest_period_s"] >= 0.0037
     assert meta["metrics"]["cycles"] == 0 and rows_on_disk(tmp_path) == 0
+    # no cycle ran on the wall clock: no lateness figures (issue 21 nit: they read 0 us)
+    assert meta["timing"]["cycles"] == 0
+    for key in ("lateness_median_s", "lateness_p99_s", "lateness_max_s"):
+        assert meta["timing"][key] is None
 
 
 def test_sigint_while_arming_interrupts_without_control(tmp_path):

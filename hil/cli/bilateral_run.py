@@ -106,7 +106,7 @@ def maybe_run(args) -> int | None:
               f"{arming['exchange_median_s'] * 1e6:.0f} us, p99 "
               f"{arming['exchange_p99_s'] * 1e6:.0f} us")
     t = res.summary["timing"]
-    if loaded.cfg.clock == "realtime" and "lateness_p99_s" in t:
+    if loaded.cfg.clock == "realtime" and t.get("lateness_p99_s") is not None:
         print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "
               f"{t['lateness_p99_s'] * 1e6:.0f} us, max {t['lateness_max_s'] * 1e6:.0f} us, "
               f"missed cycles {t['missed_cycles']}")

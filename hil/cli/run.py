@@ -168,7 +168,7 @@ def report(cfg, result, out: Path) -> None:
               f"{arming['exchange_median_s'] * 1e6:.0f} us, p99 {arming['exchange_p99_s'] * 1e6:.0f} us")
     if cfg.clock == "realtime" and s.get("timing"):
         t = s["timing"]
-        if "lateness_p99_s" in t:
+        if t.get("lateness_p99_s") is not None:  # none when no cycle ran on the wall clock
             print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "
                   f"{t['lateness_p99_s'] * 1e6:.0f} us, max {t['lateness_max_s'] * 1e6:.0f} us, "
                   f"missed cycles {t['missed_cycles']}")

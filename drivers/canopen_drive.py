@@ -38,6 +38,25 @@ from drivers.protocol.drive import DriveBusError, DriveError, DriveTimeout, Feed
 
 log = logging.getLogger("drivers.canopen")
 
+
+class _SdoAbortLogFilter(logging.Filter):
+    """canopen logs an SDO transfer it aborts itself (a timed-out upload or download) at ERROR;
+    the drive then raises its own error naming the object and the node, so that line is a
+    debug one: shown only when canopen's logger is at DEBUG (``hil -vv``)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not str(record.msg).startswith("Transfer aborted by client"):
+            return True
+        if not logging.getLogger(record.name).isEnabledFor(logging.DEBUG):
+            return False
+        record.levelno, record.levelname = logging.DEBUG, "DEBUG"
+        return True
+
+
+_SDO_LOG = logging.getLogger("canopen.sdo.client")
+if not any(isinstance(f, _SdoAbortLogFilter) for f in _SDO_LOG.filters):
+    _SDO_LOG.addFilter(_SdoAbortLogFilter())
+
 #: objects the TPDOs must carry, and those used when present
 REQUIRED_TPDO_OBJECTS = ((0x6041, 0), (0x6064, 0))
 REQUIRED_RPDO_OBJECTS = ((0x6040, 0), (0x6071, 0))

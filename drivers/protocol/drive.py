@@ -98,6 +98,7 @@ class Drive(ABC):
         self.cycles = 0
         self.last_feedback = Feedback()
         self._armed = False  # enable() was attempted and no disable() has completed since
+        self._disable_warned = False  # a failed disable was warned about since the enable
         #: emulators started before open() and closed after close() (the in-process servo)
         self.companions: list = []
 
@@ -135,6 +136,7 @@ class Drive(ABC):
         if not self.is_open:
             self.open()
         self._armed = True
+        self._disable_warned = False
         self._enable()
         self.enabled = True
         self.cycles = 0
@@ -181,7 +183,10 @@ class Drive(ABC):
             self._disable()
             self._armed = False
         except Exception as exc:  # noqa: BLE001 (the session is ending; report and carry on)
-            log.warning("%s drive: disable failed: %s", self.kind, exc)
+            # said once per enable: close() tries again, and fails the same way, quietly
+            log.log(logging.DEBUG if getattr(self, "_disable_warned", False) else logging.WARNING,
+                    "%s drive: disable failed: %s", self.kind, exc)
+            self._disable_warned = True
         if was:
             log.info("%s drive disabled", self.kind)
 

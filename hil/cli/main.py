@@ -1,9 +1,13 @@
+# PYTHON_ARGCOMPLETE_OK
 """``hil``: run HIL sessions, check configs, list scenarios, plot recordings, run a servo.
 
 Exit codes: 0 completed, 3 safety stop, 2 bad input (message on stderr, no traceback),
 1 internal error, 130 interrupted (SIGINT or SIGTERM, at any moment). A reader of stdout or
 stderr that goes away (``hil run ... | head``) changes none of them: what was left to print is
 dropped, the session and its plots finish as they would have.
+
+``-v``/``-vv`` (more log output) and ``-q`` (errors only, no progress line) go before or after
+the verb. Shell completion (argcomplete): ``eval "$(register-python-argcomplete hil)"``.
 """
 from __future__ import annotations
 
@@ -21,16 +25,68 @@ def _terminate_as_interrupt(signum, _frame) -> None:
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
+def version() -> str:
+    """The installed distribution's version (the source tree's when not installed)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("smith-hil")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def build_parser():
     import argparse
     import importlib
 
     p = argparse.ArgumentParser(prog="hil", description=__doc__.splitlines()[0])
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument("--version", action="version", version=f"%(prog)s {version()}")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more log output (-vv: debug); also after the verb")
+    p.add_argument("-q", "--quiet", dest="quiet_top", action="store_true",
+                   help="errors only, no progress line; also after the verb")
     sub = p.add_subparsers(dest="verb", metavar="VERB", required=True)
     for verb in VERBS:
         importlib.import_module(f"hil.cli.{verb}").register(sub)
+    for sp in sub.choices.values():
+        _add_verbosity(sp)
     return p
+
+
+def _add_verbosity(sp) -> None:
+    """``-v`` and ``-q`` after the verb too (a verb's own ``--quiet`` gets ``-q`` beside it)."""
+    import argparse
+
+    sp.add_argument("-v", "--verbose", dest="verbose_verb", action="count", default=0,
+                    help="more log output (-vv: debug)")
+    try:
+        sp.add_argument("-q", "--quiet", dest="quiet", action="store_true",
+                        help="errors only, no progress line")
+    except argparse.ArgumentError:  # the verb has its own --quiet: -q is the same switch
+        try:
+            sp.add_argument("-q", dest="quiet", action="store_true", help=argparse.SUPPRESS)
+        except argparse.ArgumentError:  # and its own -q
+            pass
+
+
+def _log_level(args) -> int:
+    import logging
+
+    if args.quiet:
+        return logging.ERROR
+    return logging.WARNING - 10 * min(args.verbose + args.verbose_verb, 2)
+
+
+def _complete(parser) -> None:
+    """Shell completion, when argcomplete is installed and the shell asks (else nothing)."""
+    if "_ARGCOMPLETE" not in os.environ:
+        return
+    try:
+        import argcomplete
+    except ImportError:
+        return
+    argcomplete.autocomplete(parser)
 
 
 class _PipeSafe:
@@ -84,12 +140,14 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _terminate_as_interrupt)
     verb = "?"
     try:
-        args = build_parser().parse_args(argv)
+        parser = build_parser()
+        _complete(parser)
+        args = parser.parse_args(argv)
         verb = args.verb
+        args.quiet = bool(getattr(args, "quiet", False) or args.quiet_top)
         import logging
 
-        logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
-                            format="%(levelname)s %(name)s: %(message)s")
+        logging.basicConfig(level=_log_level(args), format="%(levelname)s %(name)s: %(message)s")
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         _eprint(f"hil {verb}: interrupted")

@@ -27,7 +27,8 @@ def register(sub) -> None:
                    + ", or .gz); a bilateral run writes one per CANopen drive, "
                      "FILE with .master/.slave before its suffix")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress line, errors only in the log")
     p.set_defaults(func=run)
 
 

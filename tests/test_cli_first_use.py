@@ -1,0 +1,68 @@
+"""What users of Python command lines expect of ``hil`` (issue 21, first use): ``--version``,
+``python -m hil``, ``-v``/``-q`` before or after the verb, shell completion."""
+import logging
+import os
+import subprocess
+import sys
+from importlib.metadata import version
+from pathlib import Path
+
+import pytest
+
+from hil.cli.main import _log_level, build_parser, main
+
+HIL = str(Path(sys.executable).with_name("hil"))
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.strip() == f"hil {version('smith-hil')}"
+
+
+def test_python_dash_m_hil():
+    r = subprocess.run([sys.executable, "-m", "hil", "--version"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == f"hil {version('smith-hil')}", r.stderr
+    r = subprocess.run([sys.executable, "-m", "hil", "check", "thesis2-smith-right-delay"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.startswith("ok: thesis2"), r.stderr
+
+
+@pytest.mark.parametrize(("argv", "level"), [
+    (["check", "x"], logging.WARNING),
+    (["-v", "check", "x"], logging.INFO),
+    (["check", "x", "-v"], logging.INFO),
+    (["-v", "check", "x", "-v"], logging.DEBUG),
+    (["check", "x", "-vv"], logging.DEBUG),
+    (["-q", "check", "x"], logging.ERROR),
+    (["check", "x", "-q"], logging.ERROR),
+    (["run", "x", "-q"], logging.ERROR),
+    (["run", "x", "--quiet"], logging.ERROR),
+    (["sweep", "x", "-q"], logging.ERROR),
+])
+def test_verbosity_before_or_after_the_verb(argv, level):
+    args = build_parser().parse_args(argv)
+    args.quiet = bool(getattr(args, "quiet", False) or args.quiet_top)
+    assert _log_level(args) == level
+
+
+def test_quiet_before_the_verb_turns_the_progress_line_off(capsys, tmp_path):
+    code = main(["-q", "run", "thesis2-smith-right-delay", "--set", "duration_s=0.05",
+                 "--no-plots", "--out", str(tmp_path / "r")])
+    assert code == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_shell_completion(tmp_path):
+    out = tmp_path / "completions"
+    env = dict(os.environ, _ARGCOMPLETE="1", _ARGCOMPLETE_IFS="\n", COMP_LINE="hil sc",
+               COMP_POINT="6", COMP_TYPE="9", _ARGCOMPLETE_STDOUT_FILENAME=str(out))
+    r = subprocess.run([HIL], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert out.read_text().split() == ["scenarios"], out.read_text()
+    env["COMP_LINE"] = "hil run --can"
+    env["COMP_POINT"] = str(len(env["COMP_LINE"]))
+    subprocess.run([HIL], env=env, capture_output=True, text=True, timeout=120)
+    assert "--can-log" in out.read_text()

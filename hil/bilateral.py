@@ -238,7 +238,7 @@ def load_bilateral(path: str | os.PathLike, overrides: list[str] | tuple[str, ..
     return LoadedBilateral(cfg, axes[0], axes[1], str(path))
 
 
-def _check_bilateral(cfg: BilateralConfig, data: dict) -> None:
+def _check_bilateral(cfg: BilateralConfig, data: SourceMap) -> None:
     """What the ranges of single keys cannot say: the cut-off below the Nyquist rate, the
     estimator's lag range within the Smith history (both named by their own keys)."""
     b, ts = cfg.bilateral, cfg.sample_time_s

@@ -66,3 +66,28 @@ def test_shell_completion(tmp_path):
     env["COMP_POINT"] = str(len(env["COMP_LINE"]))
     subprocess.run([HIL], env=env, capture_output=True, text=True, timeout=120)
     assert "--can-log" in out.read_text()
+
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_check_names_a_drive_file_as_a_drive_file(capsys):
+    code = main(["check", str(ROOT / "configs/drives/virtual-servo-hub.yaml")])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert out.startswith("ok: drive file ") and "CANopen node 5 on socketcand:can0" in out
+    assert "controller" not in out  # not a scenario with defaults filled in
+
+
+def test_check_refuses_a_bad_drive_file(capsys, tmp_path):
+    bad = tmp_path / "drive.yaml"
+    bad.write_text(f"include: {ROOT}/configs/drives/virtual-servo-tcp.yaml\n"
+                   "drive: {baudrate: -5}\n")
+    code = main(["check", str(bad)])
+    err = capsys.readouterr().err
+    assert code == 2 and "drive.baudrate" in err and str(bad) in err, err
+
+
+def test_check_of_a_scenario_is_unchanged(capsys):
+    assert main(["check", "thesis4-cdob"]) == 0
+    assert capsys.readouterr().out.startswith("ok: thesis4-cdob: cdob controller")

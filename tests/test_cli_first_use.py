@@ -91,3 +91,20 @@ def test_check_refuses_a_bad_drive_file(capsys, tmp_path):
 def test_check_of_a_scenario_is_unchanged(capsys):
     assert main(["check", "thesis4-cdob"]) == 0
     assert capsys.readouterr().out.startswith("ok: thesis4-cdob: cdob controller")
+
+
+def test_run_summary_gives_the_shifted_tracking_figure_first_labelled(capsys, tmp_path):
+    """The headline figure is the one run.json, docs/results and the README tables call
+    tracking_rms_shifted_m; the unshifted one beside it, labelled."""
+    import json
+
+    out = tmp_path / "r"
+    assert main(["run", "thesis7-self-correcting-sine", "-q", "--no-plots", "--set",
+                 "duration_s=2", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    m = json.loads((out / "run.json").read_text())
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip().startswith("tracking rms")]
+    assert lines == [
+        f"tracking rms {m['tracking_rms_shifted_m'] * 1e3:.3f} mm, shifted by the "
+        f"forward delay (as in the tables)",
+        f"tracking rms {m['tracking_rms_m'] * 1e3:.3f} mm, unshifted (x - x_ref)"]

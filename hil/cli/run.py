@@ -151,14 +151,28 @@ def run(args) -> int:
     return session_exit("run", result.outcome, result.stop_reason, result.exit_code)
 
 
+def tracking_lines(m: dict) -> list[str]:
+    """The tracking figures, labelled (on the recorded position): first the shifted RMS the
+    docs and results tables use (x against the reference delayed by the forward delay of the
+    command being applied: the best a delayed loop can do), then the plain x - x_ref."""
+    shifted, plain = m.get("tracking_rms_shifted_m"), m.get("tracking_rms_m")
+    lines = []
+    if shifted is not None:
+        lines.append(f"tracking rms {shifted * 1e3:.3f} mm, shifted by the forward "
+                     f"delay (as in the tables)")
+    if plain is not None:
+        lines.append(f"tracking rms {plain * 1e3:.3f} mm, unshifted (x - x_ref)")
+    return lines
+
+
 def report(cfg, result, out: Path) -> None:
     """The run's outcome and headline figures on stdout."""
     s = result.summary
     print(f"{cfg.name}: {result.outcome}" + (f" ({result.stop_reason})" if result.stop_reason else ""))
     m = s["metrics"]
-    rms = m.get("tracking_rms_m")
-    print(f"  cycles {m['cycles']}  simulated {m['simulated_s']:.3f} s  wall {m['wall_s']:.3f} s"
-          + (f"  tracking rms {rms * 1e3:.3f} mm" if rms is not None else ""))
+    print(f"  cycles {m['cycles']}  simulated {m['simulated_s']:.3f} s  wall {m['wall_s']:.3f} s")
+    for line in tracking_lines(m):
+        print("  " + line)
     est = s.get("estimator", {})
     if est.get("rtt_est_rmse_s") is not None:
         print(f"  round-trip estimate rmse {est['rtt_est_rmse_s'] * 1e3:.2f} ms, first valid at "

@@ -108,3 +108,28 @@ def test_run_summary_gives_the_shifted_tracking_figure_first_labelled(capsys, tm
         f"tracking rms {m['tracking_rms_shifted_m'] * 1e3:.3f} mm, shifted by the "
         f"forward delay (as in the tables)",
         f"tracking rms {m['tracking_rms_m'] * 1e3:.3f} mm, unshifted (x - x_ref)"]
+
+
+def test_one_rule_for_paths_on_the_command_line(capsys, monkeypatch):
+    """--drive FILE and --set drives.master=FILE are both relative to the working directory
+    (a YAML file's own paths: to its folder)."""
+    monkeypatch.chdir(ROOT)
+    rel = "configs/drives/direct-thesis-motor.yaml"
+    assert main(["check", "thesis2-smith-right-delay", "--drive", rel]) == 0
+    assert main(["check", "bilateral1-no-delay", "--set", f"drives.master={rel}"]) == 0
+    assert main(["check", "bilateral1-no-delay", "--set",
+                 f"drives={{master: {rel}, slave: {rel}}}"]) == 0
+    monkeypatch.chdir(ROOT / "configs")
+    code = main(["check", "bilateral1-no-delay", "--set", f"drives.master={rel}"])
+    err = capsys.readouterr().err
+    assert code == 2 and str(ROOT / "configs" / rel) in err, err  # from here, not the scenario
+
+
+@pytest.mark.parametrize("verb", ["run", "check", "probe", "identify"])
+def test_help_says_the_paths_rule(capsys, verb):
+    with pytest.raises(SystemExit):
+        main([verb, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "relative to the working directory" in text
+    if verb in ("probe", "identify"):
+        assert "drive YAML file" in text and "scenario name" not in text

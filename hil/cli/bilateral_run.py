@@ -24,9 +24,44 @@ def _load_if_bilateral(args):
                        "drives: {master: FILE, slave: FILE}")
     extra = ["clock=realtime"] if getattr(args, "realtime", False) else []
     try:
-        return load_bilateral(path, list(args.overrides) + extra)
+        return load_bilateral(path, [cwd_paths(o) for o in args.overrides] + extra)
     except ConfigError as exc:
         raise BadInput(str(exc)) from None
+
+
+def cwd_paths(override: str) -> str:
+    """``--set drives.ROLE=FILE`` (or ``drives={master: A, slave: B}``) with each relative
+    FILE made absolute from the working directory: every path on the command line is
+    relative to the working directory (``--drive`` too), every path in a YAML file to that
+    file's folder."""
+    from hil.config import parse_override
+
+    try:
+        parts, value = parse_override(override)
+    except ConfigError:
+        return override  # the loader says what is wrong with it
+    if parts == ["drives"] and isinstance(value, dict):
+        files = dict(value)
+    elif len(parts) == 2 and parts[0] == "drives" and isinstance(value, str):
+        files = {parts[1]: value}
+    else:
+        return override
+    if not any(isinstance(v, str) and v and not Path(v).is_absolute() for v in files.values()):
+        return override
+    absolute = {k: str(Path(v).absolute()) if isinstance(v, str) and v else v
+                for k, v in files.items()}
+    if parts == ["drives"]:
+        import json
+
+        return "drives=" + json.dumps(absolute)
+    return f"drives.{parts[1]}={json_str(absolute[parts[1]])}"
+
+
+def json_str(text: str) -> str:
+    """A YAML scalar that reads back as ``text`` (a JSON string is one)."""
+    import json
+
+    return json.dumps(text)
 
 
 def maybe_check(args) -> int | None:

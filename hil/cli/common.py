@@ -18,10 +18,24 @@ class BadInput(Exception):
     """Raised by verbs for user errors: printed without a traceback, exit code 2."""
 
 
+#: the rule for paths, said in every verb's --help
+PATHS_RULE = ("paths on the command line are relative to the working directory, paths inside a "
+              "YAML file to that file's folder")
+
+
 def add_config_args(p: argparse.ArgumentParser, what: str = "SCENARIO|FILE") -> None:
-    p.add_argument("config", metavar=what, help="built-in scenario name or YAML file")
+    if what == "DRIVE.yaml":
+        text = ("drive YAML file (configs/drives/*.yaml; a scenario file works too: its drive "
+                "is used)")
+    else:
+        text = "built-in scenario name (see `hil scenarios`) or YAML file"
+    p.add_argument("config", metavar=what, help=text)
+    example = "drive.node_id=6" if what == "DRIVE.yaml" else "controller.kp=400"
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key, e.g. --set controller.kp=400 (repeatable)")
+                   help=f"override a config key, e.g. --set {example} (repeatable); "
+                        "a path given here (drives.master=FILE, link.round_trip.file=FILE) is "
+                        "relative to the working directory")
+    p.epilog = f"Paths: {PATHS_RULE}."
 
 
 def load(args: argparse.Namespace, extra: list[str] | None = None,

@@ -20,7 +20,8 @@ def register(sub) -> None:
     p.add_argument("--force", action="store_true",
                    help="replace the recording already in --out (never done without it)")
     p.add_argument("--drive", metavar="DRIVE.yaml",
-                   help="use the drive (and plant) of this YAML instead of the scenario's")
+                   help="use the drive (and plant) of this YAML instead of the scenario's "
+                        "(relative to the working directory)")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock")
     p.add_argument("--can-log", metavar="FILE",
                    help="log the CAN frames of a canopen drive (" + " ".join(sorted(can_log_suffixes()))

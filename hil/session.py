@@ -13,6 +13,7 @@ import gc
 import logging
 import math
 import platform
+import shutil
 import signal
 import sys
 import threading
@@ -655,16 +656,39 @@ class _LoopState:
 
 
 class _Progress:
-    """A progress bar (and live status line in real time) on stderr, for runs over a second."""
+    """A progress bar (and live status in real time) on stderr, for runs over a second.
 
-    def __init__(self, n: int, ts: float, enabled: bool, status: bool) -> None:
+    On a terminal: tqdm's bar, sized to the terminal at each refresh (the status trimmed at its
+    right end on a narrow one), at most 5 refreshes a second; elsewhere (a log file, a pipe) one
+    plain line a second. ``ncols``: a fixed width instead of the terminal's (tests)."""
+
+    def __init__(self, n: int, ts: float, enabled: bool, status: bool,
+                 ncols: int | None = None, stream=None) -> None:
         self.n, self.ts = n, ts
-        self.enabled = (enabled and sys.stderr.isatty()) or status
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = self.stream.isatty()
+        self.enabled = (enabled and self.tty) or status
         self.t0 = time.monotonic()
         self.shown = False
         self.last = 0.0
         self.last_line = 0.0
-        self.tty = sys.stderr.isatty()
+        self.ncols = ncols
+        self._bar: Any = None  # the tqdm bar once shown
+        if self.enabled and self.tty:
+            import tqdm  # noqa: F401 (imported now, not inside the first cycle it shows)
+
+    def status_text(self, k: int, core, clock) -> str:
+        """Run time [s], position error [mm], round-trip estimate [ms]; on the wall clock the
+        recent lateness p99 [us] and the missed cycles."""
+        rec = core.rec[(k - 1) % core.rec.shape[0]]
+        rtt = rec[12]
+        err = rec[3] - rec[1]
+        text = f"{k * self.ts:7.2f}s err {err * 1e3:+.3f}mm rtt {rtt * 1e3:.1f}ms"
+        if isinstance(clock, RealtimeClock):
+            recent = clock.recent_lateness_s(2000)
+            p99 = f"{float(np.percentile(recent, 99)) * 1e6:.0f}us" if recent.size else "-"
+            text += f" late p99 {p99} missed {clock.missed_cycles}"
+        return text
 
     def update(self, k: int, core, recorder, clock) -> None:
         if not self.enabled:
@@ -673,27 +697,34 @@ class _Progress:
         if now - self.t0 < 1.0 or now - self.last < 0.2:
             return
         self.last = now
-        frac = k / self.n
-        bar = "#" * int(30 * frac)
-        rec = core.rec[(k - 1) % core.rec.shape[0]]
-        rtt = rec[12]
-        err = rec[3] - rec[1]
-        extra = ""
-        if isinstance(clock, RealtimeClock):
-            recent = clock.recent_lateness_s(2000)
-            p99 = float(np.percentile(recent, 99)) if recent.size else math.nan
-            extra = f" late p99 {p99 * 1e6:6.0f}us missed {clock.missed_cycles}"
-        line = (f"[{bar:<30}] {k * self.ts:7.2f}s rtt_est {rtt * 1e3:6.1f}ms "
-                f"err {err * 1e3:+7.3f}mm{extra}")
+        text = self.status_text(k, core, clock)
         if self.tty:
-            sys.stderr.write("\r" + line)
+            bar = self._tqdm()
+            # the terminal's width now (80 when it says none), one column spare: no wrap
+            bar.ncols = self.ncols or max(20, shutil.get_terminal_size((80, 24)).columns - 1)
+            bar.n = k
+            bar.set_description_str(text, refresh=False)
+            bar.refresh()
         elif now - self.last_line >= 1.0:
-            sys.stderr.write(line + "\n")
+            bar_text = "#" * int(30 * k / self.n)
+            self.stream.write(f"[{bar_text:<30}] {text}\n")
+            self.stream.flush()
             self.last_line = now
-        sys.stderr.flush()
         self.shown = True
 
+    def _tqdm(self):
+        if self._bar is None:
+            from tqdm import tqdm
+
+            # the size from shutil (80 x 24 when the terminal says 0 x 0, as a bare pty does;
+            # tqdm would then show nothing)
+            size = shutil.get_terminal_size((80, 24))
+            self._bar = tqdm(total=self.n, file=self.stream, ncols=self.ncols or size.columns - 1,
+                             nrows=max(2, size.lines), mininterval=0.0, miniters=1,
+                             bar_format="{bar:12}| {desc}", leave=True)
+        return self._bar
+
     def close(self) -> None:
-        if self.shown and self.tty:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None

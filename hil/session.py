@@ -12,6 +12,7 @@ import functools
 import gc
 import logging
 import math
+import os
 import platform
 import shutil
 import signal
@@ -701,7 +702,7 @@ class _Progress:
         if self.tty:
             bar = self._tqdm()
             # the terminal's width now (80 when it says none), one column spare: no wrap
-            bar.ncols = self.ncols or max(20, shutil.get_terminal_size((80, 24)).columns - 1)
+            bar.ncols = self.ncols or max(20, self._size().columns - 1)
             bar.n = k
             bar.set_description_str(text, refresh=False)
             bar.refresh()
@@ -718,11 +719,20 @@ class _Progress:
 
             # the size from shutil (80 x 24 when the terminal says 0 x 0, as a bare pty does;
             # tqdm would then show nothing)
-            size = shutil.get_terminal_size((80, 24))
+            size = self._size()
             self._bar = tqdm(total=self.n, file=self.stream, ncols=self.ncols or size.columns - 1,
                              nrows=max(2, size.lines), mininterval=0.0, miniters=1,
                              bar_format="{bar:12}| {desc}", leave=True)
         return self._bar
+
+    def _size(self) -> os.terminal_size:
+        """The size of the terminal the line goes to (stderr, whatever stdout is), 80 x 24
+        when it says none."""
+        try:
+            size = os.get_terminal_size(self.stream.fileno())
+        except (OSError, ValueError, AttributeError):
+            return shutil.get_terminal_size((80, 24))
+        return os.terminal_size((size.columns or 80, size.lines or 24))
 
     def close(self) -> None:
         if self._bar is not None:

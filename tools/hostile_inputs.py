@@ -120,6 +120,46 @@ def attacks(tmp: Path) -> list[tuple[str, list[str], set[int], callable]]:
     ]
 
 
+# -- issue 21 (CLI, packaging, bilateral ranges): E11, E14 and the nits ----------------------
+def attacks_issue21_cli(tmp: Path) -> list[tuple[str, list[str], set[int], callable]]:
+    """The CLI attacks of issue 21's round: no servo on the hub, a CAN log format python-can
+    cannot write here, absurd bilateral values, a lag range longer than the Smith history."""
+    import importlib.util
+    import socket
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    hub = str(ROOT / "configs/drives/virtual-servo-hub.yaml")
+    inprocess = str(ROOT / "configs/drives/virtual-servo-inprocess.yaml")
+    bil = ["check", "bilateral5b-self-correcting-sine", "--set"]
+    run = ["run", SCENARIO, "--quiet", "--no-plots", "--set", "duration_s=0.3"]
+
+    def absent(name: str):
+        return lambda: f"{tmp / name} was created" if (tmp / name).exists() else ""
+
+    out = [
+        ("E11 no servo on the hub (run)", [*run, "--drive", hub, "--set",
+                                           f"drive.bus.options.port={port}", "--out", "nohub"],
+         {2}, absent("nohub")),
+        ("E11 no servo on the hub (probe)", ["probe", hub, "--set",
+                                             f"drive.bus.options.port={port}"], {3}, lambda: ""),
+        ("nit --can-log on two direct drives", ["run", "bilateral1-no-delay", "--no-plots",
+                                                "--can-log", "f.asc", "--out", "bilog"],
+         {2}, absent("bilog")),
+        ("nit bilateral max_lag_s beyond history_s", [*bil, "estimator.max_lag_s=1.5"], {2},
+         lambda: ""),
+    ]
+    if importlib.util.find_spec("asammdf") is None:
+        out.append(("E14 --can-log .mf4 without asammdf",
+                    [*run, "--drive", inprocess, "--can-log", "x.mf4", "--out", "mf4"],
+                    {2}, absent("mf4")))
+    for key in ("operator.hand_stiffness_N_per_m", "bilateral.kf",
+                "environment.stiffness_N_per_m", "bilateral.cdob_cutoff_rad_s"):
+        out.append((f"nit {key}=1e308", [*bil, f"{key}=1e308"], {2}, lambda: ""))
+    return out
+
+
 def _binary_recording(tmp: Path) -> Path:
     d = tmp / "binary-rec"
     d.mkdir(exist_ok=True)
@@ -143,7 +183,7 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="hil-hostile-"))
     failures = 0
     try:
-        for name, argv, allowed, check in attacks(tmp):
+        for name, argv, allowed, check in [*attacks(tmp), *attacks_issue21_cli(tmp)]:
             t0 = time.monotonic()
             try:
                 r = subprocess.run([args.hil, *argv], capture_output=True, text=True,

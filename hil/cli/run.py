@@ -88,6 +88,11 @@ def check_can_log(path: str) -> None:
     fmt = suffixes[-2] if suffixes[-1:] == [".gz"] and len(suffixes) >= 2 else (
         suffixes[-1] if suffixes else "")
     known = can_log_suffixes()
+    needs = dict(_WRITER_NEEDS)
+    if fmt not in known and fmt in needs:
+        raise BadInput(f"--can-log {path}: python-can writes {fmt} only with {needs[fmt]} "
+                       f"installed (pip install 'python-can[{fmt[1:]}]'); or use one of "
+                       f"{', '.join(sorted(known))}")
     if fmt not in known:
         raise BadInput(f"--can-log {path}: unknown log format {fmt or '(no suffix)'!r}; "
                        f"python-can writes {', '.join(sorted(known))} (optionally .gz)")

@@ -70,3 +70,26 @@ def test_probe_without_a_servo_on_the_hub(tmp_path):
     assert r.returncode == 3, r.stdout + r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.splitlines()) <= 1, r.stderr
     assert f"hil servo {HUB} --hub" in r.stdout, r.stdout
+
+
+@pytest.mark.slow
+def test_run_with_a_hub_but_no_servo_on_it(tmp_path):
+    """A hub is up (``hil hub``) but no servo node answers: the drive's error with the hint,
+    no blank plots, and the same --out takes the next run without --force (what is there
+    is the record of a run that never ran a cycle)."""
+    from virtual_servo.hub import CanHub
+
+    hub = CanHub("127.0.0.1", 0).start()
+    try:
+        port = str(hub.address[1])
+        argv = ["run", "thesis7-self-correcting-sine", "--drive", HUB, "--quiet", "--set",
+                f"drive.bus.options.port={port}", "--out", "o"]
+        r = hil(*argv, cwd=tmp_path)
+        assert r.returncode == 1, r.stderr
+        assert "Traceback" not in r.stderr and "no answer" in r.stderr
+        assert f"hil servo {HUB} --hub" in r.stderr, r.stderr
+        assert not list((tmp_path / "o").glob("*.png")), "blank plots of no cycle"
+        again = hil(*argv, cwd=tmp_path)
+        assert again.returncode == 1 and "already holds" not in again.stderr, again.stderr
+    finally:
+        hub.stop()

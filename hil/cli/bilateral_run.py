@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hil.cli.common import BadInput, check_buses, session_exit
+from hil.cli.common import BadInput, check_buses, open_hint, session_exit
 from hil.config import ConfigError
 from hil.scenarios import resolve
 
@@ -152,4 +152,7 @@ def maybe_run(args) -> int | None:
     if loaded.cfg.recording.plots and not args.no_plots and res.rec.size:
         files = plot_bilateral(out)
         print("  plots:     " + "\n             ".join(str(f) for f in files))
-    return session_exit("run", res.outcome, res.stop_reason, res.exit_code)
+    code = session_exit("run", res.outcome, res.stop_reason, res.exit_code)
+    open_hint({f"drives.{role}": (getattr(loaded, role).drive, _drive_file(loaded, role))
+               for role in ("master", "slave")}, res.outcome, int(m["cycles"]))
+    return code

@@ -70,6 +70,22 @@ def check_buses(drives: dict[str, tuple[object, str | None]]) -> None:
             raise BadInput(f"{what}: {text}") from None
 
 
+def open_hint(drives: dict[str, tuple[object, str | None]], outcome: str, cycles: int) -> None:
+    """After a run whose drive never opened (an error, no cycle) on a socketcand bus: the hint
+    to start the virtual servo there (a hub may be up with no servo node on it)."""
+    from drivers.protocol.can_bus import HUB_HINT
+
+    if outcome != "error" or cycles:
+        return
+    for what, (drive, drive_file) in drives.items():
+        bus = getattr(drive, "bus", None)
+        if getattr(drive, "kind", None) == "canopen" and getattr(bus, "interface", "") == \
+                "socketcand":
+            hint = HUB_HINT.replace("DRIVE.yaml", drive_file) if drive_file else HUB_HINT
+            eprint(f"hint: {what}: for the virtual servo on this hub, {hint}")
+            return
+
+
 def session_exit(verb: str, outcome: str, stop_reason: str, exit_code: int) -> int:
     """The CLI exit code of a finished session (an error also said on stderr)."""
     if outcome == "error":

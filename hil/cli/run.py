@@ -5,7 +5,14 @@ import os
 import time
 from pathlib import Path
 
-from hil.cli.common import BadInput, add_config_args, check_buses, load, session_exit
+from hil.cli.common import (
+    BadInput,
+    add_config_args,
+    check_buses,
+    load,
+    open_hint,
+    session_exit,
+)
 
 #: what a recording directory holds; ``--force`` removes exactly these before a new run
 RECORDING_FILES = ("samples.csv", "diagnostics.csv", "samples.parquet", "diagnostics.parquet",
@@ -18,7 +25,8 @@ def register(sub) -> None:
     add_config_args(p)
     p.add_argument("--out", metavar="DIR", help="recording directory (default runs/NAME-TIME)")
     p.add_argument("--force", action="store_true",
-                   help="replace the recording already in --out (never done without it)")
+                   help="replace the recording already in --out (never done without it, "
+                        "but for the record of a run that ran no cycle)")
     p.add_argument("--drive", metavar="DRIVE.yaml",
                    help="use the drive (and plant) of this YAML instead of the scenario's "
                         "(relative to the working directory)")
@@ -67,7 +75,7 @@ def prepare_out(out: Path, force: bool) -> None:
         raise BadInput(f"--out {out}: exists and is not a directory")
     old = [f for f in RECORDING_FILES if (out / f).exists()]
     old += [p.name for p in out.glob("*.png")] if out.is_dir() else []
-    if old and not force:
+    if old and not force and not never_ran(out):
         raise BadInput(f"--out {out}: already holds a recording ({', '.join(sorted(old))}); "
                        f"choose another directory or add --force to replace it")
     try:
@@ -79,6 +87,20 @@ def prepare_out(out: Path, force: bool) -> None:
         probe.unlink()
     except OSError as exc:
         raise BadInput(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
+
+
+def never_ran(out: Path) -> bool:
+    """The recording in ``out`` is that of a run that ran no cycle (its drive never opened, or
+    it was refused in arming): its run.json says so. Such a record holds nothing to lose and is
+    replaced without ``--force``."""
+    import json
+
+    try:
+        meta = json.loads((out / "run.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    metrics = meta.get("metrics") if isinstance(meta, dict) else None
+    return isinstance(metrics, dict) and metrics.get("cycles") == 0
 
 
 def check_can_log(path: str) -> None:
@@ -149,12 +171,15 @@ def run(args) -> int:
         raise BadInput(str(exc)) from None
     result = session.run()
     report(cfg, result, out)
-    if cfg.recording.plots and not args.no_plots:
+    cycles = int(result.summary["metrics"]["cycles"])
+    if cfg.recording.plots and not args.no_plots and cycles:
         from hil.plots import plot_run
 
         files, _, _ = plot_run(out)
         print("  plots:     " + "\n             ".join(str(f) for f in files))
-    return session_exit("run", result.outcome, result.stop_reason, result.exit_code)
+    code = session_exit("run", result.outcome, result.stop_reason, result.exit_code)
+    open_hint({"drive": (cfg.drive, args.drive)}, result.outcome, cycles)
+    return code
 
 
 def tracking_lines(m: dict) -> list[str]:

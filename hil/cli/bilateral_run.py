@@ -34,6 +34,8 @@ def cwd_paths(override: str) -> str:
     FILE made absolute from the working directory: every path on the command line is
     relative to the working directory (``--drive`` too), every path in a YAML file to that
     file's folder."""
+    import json
+
     from hil.config import parse_override
 
     try:
@@ -50,18 +52,10 @@ def cwd_paths(override: str) -> str:
         return override
     absolute = {k: str(Path(v).absolute()) if isinstance(v, str) and v else v
                 for k, v in files.items()}
+    # JSON is YAML: the values read back as written
     if parts == ["drives"]:
-        import json
-
         return "drives=" + json.dumps(absolute)
-    return f"drives.{parts[1]}={json_str(absolute[parts[1]])}"
-
-
-def json_str(text: str) -> str:
-    """A YAML scalar that reads back as ``text`` (a JSON string is one)."""
-    import json
-
-    return json.dumps(text)
+    return f"drives.{parts[1]}={json.dumps(absolute[parts[1]])}"
 
 
 def maybe_check(args) -> int | None:

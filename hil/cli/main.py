@@ -26,7 +26,7 @@ def _terminate_as_interrupt(signum, _frame) -> None:
 
 
 def version() -> str:
-    """The installed distribution's version (the source tree's when not installed)."""
+    """The installed distribution's version ("unknown" when it is not installed)."""
     from importlib.metadata import PackageNotFoundError
     from importlib.metadata import version as dist_version
 

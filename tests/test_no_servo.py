@@ -93,3 +93,16 @@ def test_run_with_a_hub_but_no_servo_on_it(tmp_path):
         assert again.returncode == 1 and "already holds" not in again.stderr, again.stderr
     finally:
         hub.stop()
+
+
+@pytest.mark.slow
+def test_run_without_a_servo_on_the_tcp_port(tmp_path):
+    tcp = str(ROOT / "configs/drives/virtual-servo-tcp.yaml")
+    argv = ["run", "thesis2-smith-right-delay", "--drive", tcp, "--quiet", "--set",
+            f"drive.port=socket://127.0.0.1:{free_port()}", "--out", "o"]
+    r = hil(*argv, cwd=tmp_path)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert f"hil servo {tcp}`" in r.stderr, r.stderr
+    assert not list((tmp_path / "o").glob("*.png"))
+    again = hil(*argv, cwd=tmp_path)
+    assert again.returncode == 1 and "already holds" not in again.stderr, again.stderr

@@ -71,18 +71,25 @@ def check_buses(drives: dict[str, tuple[object, str | None]]) -> None:
 
 
 def open_hint(drives: dict[str, tuple[object, str | None]], outcome: str, cycles: int) -> None:
-    """After a run whose drive never opened (an error, no cycle) on a socketcand bus: the hint
-    to start the virtual servo there (a hub may be up with no servo node on it)."""
+    """After a run whose drive never opened (an error, no cycle) on a socketcand bus or a
+    serial ``socket://`` port: the hint to start the virtual servo there (a hub may be up with
+    no servo node on it)."""
     from drivers.protocol.can_bus import HUB_HINT
 
     if outcome != "error" or cycles:
         return
     for what, (drive, drive_file) in drives.items():
         bus = getattr(drive, "bus", None)
+        name = drive_file or "DRIVE.yaml"
         if getattr(drive, "kind", None) == "canopen" and getattr(bus, "interface", "") == \
                 "socketcand":
-            hint = HUB_HINT.replace("DRIVE.yaml", drive_file) if drive_file else HUB_HINT
-            eprint(f"hint: {what}: for the virtual servo on this hub, {hint}")
+            eprint(f"hint: {what}: for the virtual servo on this hub, "
+                   f"{HUB_HINT.replace('DRIVE.yaml', name)}")
+            return
+        if getattr(drive, "kind", None) == "serial" and \
+                str(getattr(drive, "port", "")).startswith("socket://"):
+            eprint(f"hint: {what}: for the virtual servo on this port, start it first, in "
+                   f"another terminal: `hil servo {name}`")
             return
 
 

@@ -410,6 +410,10 @@ def test_arming_refuses_drives_that_cannot_keep_the_period(tmp_path):
     meta = run_json(tmp_path)
     assert meta["arming"]["passed"] is False and meta["arming"]["fastest_period_s"] >= 0.0037
     assert meta["metrics"]["cycles"] == 0 and rows_on_disk(tmp_path) == 0
+    # no cycle ran on the wall clock: no lateness figures (issue 21 nit: they read 0 us)
+    assert meta["timing"]["cycles"] == 0
+    for key in ("lateness_median_s", "lateness_p99_s", "lateness_max_s"):
+        assert meta["timing"][key] is None
 
 
 def test_sigint_while_arming_interrupts_without_control(tmp_path):
@@ -682,3 +686,50 @@ def test_hil_plot_of_a_bilateral_recording(tmp_path, capsys):
     assert main(["plot", str(tmp_path)]) == 0
     assert (tmp_path / "bilateral.png").is_file()
     assert "bilateral.png" in capsys.readouterr().out
+
+
+def _signal_swallowed() -> None:
+    """SIGINT whose exception a library swallowed (an ``except BaseException`` around a
+    socket call): the session's handler has seen the signal, nothing propagates."""
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # delivered by now
+    except BaseException:  # noqa: BLE001 (the point of the test)
+        pass
+
+
+def test_signal_seen_inside_an_arming_sample_sends_no_further_hold_force(tmp_path):
+    """Issue 21 E9: the signal is checked after each sample, before its hold force is
+    commanded (or batched with the next SYNC): the slave sampled 6 times, commanded 5."""
+    log: list = []
+    loaded = loaded_of("clock=realtime", "realtime.arming_cycles=1000",
+                       "realtime.arming_timeout_s=10", "realtime.arming_force=zero")
+    dm, ds = pair(loaded, log, master={"kind": "scripted"}, slave={"kind": "scripted"})
+    ds.hooks[5] = _signal_swallowed
+    res = run_bilateral(loaded, tmp_path, drives=(dm, ds), handle_signals=True)
+    assert res.outcome == "interrupted" and res.stop_reason == "signal SIGINT"
+    assert ds.samples == 6 and ds.commands == 5, (ds.samples, ds.commands)
+    assert dm.commands == 6  # its sixth hold force went out before the signal came
+    assert_both_stopped(dm, ds, log)
+
+
+class _FarAway(Logged):
+    """A drive whose position reads 1e300 m from its fourth sample on."""
+
+    def _sample(self):
+        fb = super()._sample()
+        if self.samples > 3:
+            fb = Feedback(**{k: getattr(fb, k) for k in Feedback.__slots__})
+            fb.position_m = 1e300
+        return fb
+
+
+def test_position_stop_reason_prints_numbers_briefly(tmp_path):
+    """Issue 21 nit: a stop reason with a 300-digit position; numbers in messages as %g."""
+    log: list = []
+    loaded = loaded_of()
+    dm = Logged(loaded.master, "master", log)
+    ds = _FarAway(loaded.slave, "slave", log)
+    res = run_bilateral(loaded, tmp_path, drives=(dm, ds))
+    assert res.outcome == "safety_stop" and "position limit" in res.stop_reason
+    assert "x_s 1e+300 m" in res.stop_reason and len(res.stop_reason) < 120, res.stop_reason

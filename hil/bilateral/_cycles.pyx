@@ -809,7 +809,7 @@ def run_cycles(loop, should_stop):
                 break
             if not (m_lo <= cv.x_m <= m_hi) or not (s_lo <= cv.x_s <= s_hi):
                 outcome, reason = "safety_stop", (
-                    f"position limit: x_m {cv.x_m:.4f} m, x_s {cv.x_s:.4f} m at t {cv.t:.3f} s")
+                    f"position limit: x_m {cv.x_m:.4g} m, x_s {cv.x_s:.4g} m at t {cv.t:.3f} s")
                 break
             core._measure(&cv)
             # ---- slave side: the master's packet, the slave's control, the feedback

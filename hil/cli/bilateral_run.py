@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hil.cli.common import BadInput, session_exit
+from hil.cli.common import BadInput, check_buses, open_hint, session_exit
 from hil.config import ConfigError
 from hil.scenarios import resolve
 
@@ -24,9 +24,38 @@ def _load_if_bilateral(args):
                        "drives: {master: FILE, slave: FILE}")
     extra = ["clock=realtime"] if getattr(args, "realtime", False) else []
     try:
-        return load_bilateral(path, list(args.overrides) + extra)
+        return load_bilateral(path, [cwd_paths(o) for o in args.overrides] + extra)
     except ConfigError as exc:
         raise BadInput(str(exc)) from None
+
+
+def cwd_paths(override: str) -> str:
+    """``--set drives.ROLE=FILE`` (or ``drives={master: A, slave: B}``) with each relative
+    FILE made absolute from the working directory: every path on the command line is
+    relative to the working directory (``--drive`` too), every path in a YAML file to that
+    file's folder."""
+    import json
+
+    from hil.config import parse_override
+
+    try:
+        parts, value = parse_override(override)
+    except ConfigError:
+        return override  # the loader says what is wrong with it
+    if parts == ["drives"] and isinstance(value, dict):
+        files = dict(value)
+    elif len(parts) == 2 and parts[0] == "drives" and isinstance(value, str):
+        files = {parts[1]: value}
+    else:
+        return override
+    if not any(isinstance(v, str) and v and not Path(v).is_absolute() for v in files.values()):
+        return override
+    absolute = {k: str(Path(v).absolute()) if isinstance(v, str) and v else v
+                for k, v in files.items()}
+    # JSON is YAML: the values read back as written
+    if parts == ["drives"]:
+        return "drives=" + json.dumps(absolute)
+    return f"drives.{parts[1]}={json.dumps(absolute[parts[1]])}"
 
 
 def maybe_check(args) -> int | None:
@@ -41,20 +70,48 @@ def maybe_check(args) -> int | None:
     return 0
 
 
+def _drive_file(loaded, role: str) -> str:
+    """The drive file of ``role`` as the scenario names it (relative to the scenario's
+    folder), for messages."""
+    raw = str(getattr(loaded.cfg.drives, role))
+    p = Path(raw)
+    return str(p if p.is_absolute() or not loaded.source else Path(loaded.source).parent / p)
+
+
+def can_logs(loaded, path: str) -> dict[str, str]:
+    """``--can-log FILE`` of a bilateral run: one log per CANopen drive, FILE with the role
+    before its format suffix (``frames.asc`` -> ``frames.master.asc``, ``frames.slave.asc``)."""
+    from hil.cli.run import check_can_log
+
+    kinds = {"master": loaded.master.drive.kind, "slave": loaded.slave.drive.kind}
+    roles = [r for r, k in kinds.items() if k == "canopen"]
+    if not roles:
+        raise BadInput(f"--can-log: logs the frames of CANopen drives; this scenario has none "
+                       f"(master: {kinds['master']}, slave: {kinds['slave']})")
+    p = Path(path)
+    suffix = "".join(p.suffixes[-2:]) if p.suffix.lower() == ".gz" else p.suffix
+    stem = p.name[:len(p.name) - len(suffix)] if suffix else p.name
+    logs = {r: str(p.with_name(f"{stem}.{r}{suffix}")) for r in roles}
+    for log in logs.values():
+        check_can_log(log)
+    return logs
+
+
 def maybe_run(args) -> int | None:
     """Run a bilateral scenario and return the exit code; None when it is not one."""
     loaded = _load_if_bilateral(args)
     if loaded is None:
         return None
-    from hil.bilateral_session import plot_bilateral, run_bilateral
+    from hil.bilateral_session import open_axes, plot_bilateral, run_bilateral
     from hil.cli.run import default_out, prepare_out
 
-    if getattr(args, "can_log", None):
-        raise BadInput("--can-log needs a canopen drive")
+    logs = can_logs(loaded, args.can_log) if getattr(args, "can_log", None) else {}
     out = Path(args.out) if args.out else default_out(loaded.name)
+    check_buses({f"drives.{role}": (getattr(loaded, role).drive,
+                                    _drive_file(loaded, role)) for role in ("master", "slave")})
     prepare_out(out, args.force)
     try:
-        res = run_bilateral(loaded, out, handle_signals=True)
+        res = run_bilateral(loaded, out, drives=open_axes(loaded, logs), handle_signals=True)
     except (ValueError, OSError) as exc:  # a drive that cannot be built (its port, ...)
         raise BadInput(str(exc)) from None
     m = res.summary["metrics"]
@@ -86,13 +143,18 @@ def maybe_run(args) -> int | None:
               f"{arming['exchange_median_s'] * 1e6:.0f} us, p99 "
               f"{arming['exchange_p99_s'] * 1e6:.0f} us")
     t = res.summary["timing"]
-    if loaded.cfg.clock == "realtime" and "lateness_p99_s" in t:
+    if loaded.cfg.clock == "realtime" and t.get("lateness_p99_s") is not None:
         print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "
               f"{t['lateness_p99_s'] * 1e6:.0f} us, max {t['lateness_max_s'] * 1e6:.0f} us, "
               f"missed cycles {t['missed_cycles']}")
     print(f"  recording: {out / 'samples.csv'}")
     print(f"  summary:   {out / 'run.json'}")
+    for role, log in logs.items():
+        print(f"  CAN log:   {log} ({role})")
     if loaded.cfg.recording.plots and not args.no_plots and res.rec.size:
         files = plot_bilateral(out)
         print("  plots:     " + "\n             ".join(str(f) for f in files))
-    return session_exit("run", res.outcome, res.stop_reason, res.exit_code)
+    code = session_exit("run", res.outcome, res.stop_reason, res.exit_code)
+    open_hint({f"drives.{role}": (getattr(loaded, role).drive, _drive_file(loaded, role))
+               for role in ("master", "slave")}, res.outcome, int(m["cycles"]))
+    return code

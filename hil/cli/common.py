@@ -19,10 +19,24 @@ class BadInput(Exception):
     """Raised by verbs for user errors: printed without a traceback, exit code 2."""
 
 
+#: the rule for paths, said in every verb's --help
+PATHS_RULE = ("paths on the command line are relative to the working directory, paths inside a "
+              "YAML file to that file's folder")
+
+
 def add_config_args(p: argparse.ArgumentParser, what: str = "SCENARIO|FILE") -> None:
-    p.add_argument("config", metavar=what, help="built-in scenario name or YAML file")
+    if what == "DRIVE.yaml":
+        text = ("drive YAML file (configs/drives/*.yaml; a scenario file works too: its drive "
+                "is used)")
+    else:
+        text = "built-in scenario name (see `hil scenarios`) or YAML file"
+    p.add_argument("config", metavar=what, help=text)
+    example = "drive.node_id=6" if what == "DRIVE.yaml" else "controller.kp=400"
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key, e.g. --set controller.kp=400 (repeatable)")
+                   help=f"override a config key, e.g. --set {example} (repeatable); "
+                        "a path given here (drives.master=FILE, link.round_trip.file=FILE) is "
+                        "relative to the working directory")
+    p.epilog = f"Paths: {PATHS_RULE}."
 
 
 def load(args: argparse.Namespace, extra: list[str] | None = None,
@@ -38,6 +52,46 @@ def load(args: argparse.Namespace, extra: list[str] | None = None,
         return load_config(path, list(args.overrides) + list(extra or []), drive_file=drive_file)
     except ConfigError as exc:
         raise BadInput(str(exc)) from None
+
+
+def check_buses(drives: dict[str, tuple[object, str | None]]) -> None:
+    """Before anything is written: each CAN hub the drives need answers (BadInput naming the
+    hub and how to start it otherwise). ``drives``: {what: (drive section, drive file or
+    None)}."""
+    from drivers.protocol.can_bus import check_reachable
+    from drivers.protocol.drive import DriveTimeout
+
+    for what, (drive, drive_file) in drives.items():
+        if getattr(drive, "kind", None) != "canopen":
+            continue
+        try:
+            check_reachable(drive.bus)  # type: ignore[attr-defined]
+        except DriveTimeout as exc:
+            text = str(exc).replace("DRIVE.yaml", drive_file) if drive_file else str(exc)
+            raise BadInput(f"{what}: {text}") from None
+
+
+def open_hint(drives: dict[str, tuple[object, str | None]], outcome: str, cycles: int) -> None:
+    """After a run whose drive never opened (an error, no cycle) on a socketcand bus or a
+    serial ``socket://`` port: the hint to start the virtual servo there (a hub may be up with
+    no servo node on it)."""
+    from drivers.protocol.can_bus import HUB_HINT
+
+    if outcome != "error" or cycles:
+        return
+    for what, (drive, drive_file) in drives.items():
+        bus = getattr(drive, "bus", None)
+        name = drive_file or "DRIVE.yaml"
+        if getattr(drive, "kind", None) == "canopen" and getattr(bus, "interface", "") == \
+                "socketcand":
+            eprint(f"hint: {what}: for the virtual servo on this hub, "
+                   f"{HUB_HINT.replace('DRIVE.yaml', name)}")
+            return
+        if getattr(drive, "kind", None) == "serial" and \
+                str(getattr(drive, "port", "")).startswith("socket://"):
+            eprint(f"hint: {what}: for the virtual servo on this port, start it first, in "
+                   f"another terminal: `hil servo {name}`")
+            return
 
 
 def session_exit(verb: str, outcome: str, stop_reason: str, exit_code: int) -> int:

@@ -5,7 +5,14 @@ import os
 import time
 from pathlib import Path
 
-from hil.cli.common import BadInput, add_config_args, load, session_exit
+from hil.cli.common import (
+    BadInput,
+    add_config_args,
+    check_buses,
+    load,
+    open_hint,
+    session_exit,
+)
 
 #: what a recording directory holds; ``--force`` removes exactly these before a new run
 RECORDING_FILES = ("samples.csv", "diagnostics.csv", "samples.parquet", "diagnostics.parquet",
@@ -20,24 +27,38 @@ def register(sub) -> None:
     add_config_args(p)
     p.add_argument("--out", metavar="DIR", help="recording directory (default runs/NAME-TIME)")
     p.add_argument("--force", action="store_true",
-                   help="replace the recording already in --out (never done without it)")
+                   help="replace the recording already in --out (never done without it, "
+                        "but for the record of a run that ran no cycle)")
     p.add_argument("--drive", metavar="DRIVE.yaml",
-                   help="use the drive (and plant) of this YAML instead of the scenario's")
+                   help="use the drive (and plant) of this YAML instead of the scenario's "
+                        "(relative to the working directory)")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock")
     p.add_argument("--can-log", metavar="FILE",
-                   help="log CAN frames (" + " ".join(sorted(can_log_suffixes())) + ", or .gz)")
+                   help="log the CAN frames of a canopen drive (" + " ".join(sorted(can_log_suffixes()))
+                   + ", or .gz); a bilateral run writes one per CANopen drive, "
+                     "FILE with .master/.slave before its suffix")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress line, errors only in the log")
     p.set_defaults(func=run)
 
 
+#: writers of python-can that need a package of their own: (suffix, module)
+_WRITER_NEEDS = ((".mf4", "asammdf"),)
+
+
 def can_log_suffixes() -> set[str]:
-    """File suffixes python-can's ``can.Logger`` writes."""
+    """File suffixes python-can's ``can.Logger`` writes here (a writer whose package is not
+    installed, as .mf4 without asammdf, left out)."""
+    import importlib.util
+
     try:
         from can.io.logger import MESSAGE_WRITERS
     except ImportError:  # python-can without the table: the formats it always had
         return {".asc", ".blf", ".csv", ".db", ".log", ".trc", ".txt"}
-    return set(MESSAGE_WRITERS)
+    missing = {suffix for suffix, module in _WRITER_NEEDS
+               if importlib.util.find_spec(module) is None}
+    return set(MESSAGE_WRITERS) - missing
 
 
 def default_out(name: str) -> Path:
@@ -60,7 +81,7 @@ def prepare_out(out: Path, force: bool) -> None:
                        f"choose another directory")
     old = [f for f in RECORDING_FILES if (out / f).exists()]
     old += [p.name for p in out.glob("*.png")] if out.is_dir() else []
-    if old and not force:
+    if old and not force and not never_ran(out):
         raise BadInput(f"--out {out}: already holds a recording ({', '.join(sorted(old))}); "
                        f"choose another directory or add --force to replace it")
     try:
@@ -74,6 +95,20 @@ def prepare_out(out: Path, force: bool) -> None:
         raise BadInput(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
 
 
+def never_ran(out: Path) -> bool:
+    """The recording in ``out`` is that of a run that ran no cycle (its drive never opened, or
+    it was refused in arming): its run.json says so. Such a record holds nothing to lose and is
+    replaced without ``--force``."""
+    import json
+
+    try:
+        meta = json.loads((out / "run.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    metrics = meta.get("metrics") if isinstance(meta, dict) else None
+    return isinstance(metrics, dict) and metrics.get("cycles") == 0
+
+
 def check_can_log(path: str) -> None:
     """A ``--can-log`` file python-can can write, in a directory that exists and is writable."""
     p = Path(path)
@@ -81,6 +116,11 @@ def check_can_log(path: str) -> None:
     fmt = suffixes[-2] if suffixes[-1:] == [".gz"] and len(suffixes) >= 2 else (
         suffixes[-1] if suffixes else "")
     known = can_log_suffixes()
+    needs = dict(_WRITER_NEEDS)
+    if fmt not in known and fmt in needs:
+        raise BadInput(f"--can-log {path}: python-can writes {fmt} only with {needs[fmt]} "
+                       f"installed (pip install 'python-can[{fmt[1:]}]'); or use one of "
+                       f"{', '.join(sorted(known))}")
     if fmt not in known:
         raise BadInput(f"--can-log {path}: unknown log format {fmt or '(no suffix)'!r}; "
                        f"python-can writes {', '.join(sorted(known))} (optionally .gz)")
@@ -91,6 +131,23 @@ def check_can_log(path: str) -> None:
         raise BadInput(f"--can-log {path}: directory {parent} does not exist")
     if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise BadInput(f"--can-log {path}: not writable")
+    _try_writer(path, fmt + (".gz" if suffixes[-1:] == [".gz"] else ""))
+
+
+def _try_writer(path: str, suffix: str) -> None:
+    """Open and stop python-can's writer for ``suffix`` on a scratch file, so that a format
+    it cannot write here is refused before any session opens (not after, with an empty
+    recording)."""
+    import tempfile
+
+    import can
+
+    with tempfile.TemporaryDirectory(prefix="hil-can-log-") as tmp:
+        try:
+            can.Logger(str(Path(tmp) / f"probe{suffix}")).stop()
+        except Exception as exc:  # noqa: BLE001 (any refusal of the writer is the user's to see)
+            raise BadInput(f"--can-log {path}: python-can cannot write {suffix} here: "
+                           f"{exc}") from None
 
 
 def run_master(cfg, args, out: Path) -> int:
@@ -129,9 +186,11 @@ def run(args) -> int:
     kwargs = {}
     if args.can_log:
         if cfg.drive.kind != "canopen":
-            raise BadInput("--can-log needs a canopen drive")
+            raise BadInput(f"--can-log: logs the frames of a canopen drive; this drive is "
+                           f"{cfg.drive.kind}")
         check_can_log(args.can_log)
         kwargs["can_log"] = args.can_log
+    check_buses({"drive": (cfg.drive, args.drive)})
     prepare_out(out, args.force)
     if cfg.link.transport != "emulated":
         return run_master(cfg, args, out)
@@ -143,12 +202,29 @@ def run(args) -> int:
         raise BadInput(str(exc)) from None
     result = session.run()
     report(cfg, result, out)
-    if cfg.recording.plots and not args.no_plots:
+    cycles = int(result.summary["metrics"]["cycles"])
+    if cfg.recording.plots and not args.no_plots and cycles:
         from hil.plots import plot_run
 
         files, _, _ = plot_run(out)
         print("  plots:     " + "\n             ".join(str(f) for f in files))
-    return session_exit("run", result.outcome, result.stop_reason, result.exit_code)
+    code = session_exit("run", result.outcome, result.stop_reason, result.exit_code)
+    open_hint({"drive": (cfg.drive, args.drive)}, result.outcome, cycles)
+    return code
+
+
+def tracking_lines(m: dict) -> list[str]:
+    """The tracking figures, labelled (on the recorded position): first the shifted RMS the
+    docs and results tables use (x against the reference delayed by the forward delay of the
+    command being applied: the best a delayed loop can do), then the plain x - x_ref."""
+    shifted, plain = m.get("tracking_rms_shifted_m"), m.get("tracking_rms_m")
+    lines = []
+    if shifted is not None:
+        lines.append(f"tracking rms {shifted * 1e3:.3f} mm, shifted by the forward "
+                     f"delay (as in the tables)")
+    if plain is not None:
+        lines.append(f"tracking rms {plain * 1e3:.3f} mm, unshifted (x - x_ref)")
+    return lines
 
 
 def report(cfg, result, out: Path) -> None:
@@ -156,9 +232,9 @@ def report(cfg, result, out: Path) -> None:
     s = result.summary
     print(f"{cfg.name}: {result.outcome}" + (f" ({result.stop_reason})" if result.stop_reason else ""))
     m = s["metrics"]
-    rms = m.get("tracking_rms_m")
-    print(f"  cycles {m['cycles']}  simulated {m['simulated_s']:.3f} s  wall {m['wall_s']:.3f} s"
-          + (f"  tracking rms {rms * 1e3:.3f} mm" if rms is not None else ""))
+    print(f"  cycles {m['cycles']}  simulated {m['simulated_s']:.3f} s  wall {m['wall_s']:.3f} s")
+    for line in tracking_lines(m):
+        print("  " + line)
     est = s.get("estimator", {})
     if est.get("rtt_est_rmse_s") is not None:
         print(f"  round-trip estimate rmse {est['rtt_est_rmse_s'] * 1e3:.2f} ms, first valid at "
@@ -169,7 +245,7 @@ def report(cfg, result, out: Path) -> None:
               f"{arming['exchange_median_s'] * 1e6:.0f} us, p99 {arming['exchange_p99_s'] * 1e6:.0f} us")
     if cfg.clock == "realtime" and s.get("timing"):
         t = s["timing"]
-        if "lateness_p99_s" in t:
+        if t.get("lateness_p99_s") is not None:  # none when no cycle ran on the wall clock
             print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "
                   f"{t['lateness_p99_s'] * 1e6:.0f} us, max {t['lateness_max_s'] * 1e6:.0f} us, "
                   f"missed cycles {t['missed_cycles']}")

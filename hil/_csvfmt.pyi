@@ -11,3 +11,7 @@ def format_rows(block: np.ndarray, start: int, stop: int, ncols: int) -> bytes:
     """Rows start:stop, first ncols columns, as CSV lines."""
 def format_columns(block: np.ndarray, start: int, stop: int, columns: object) -> bytes:
     """Rows start:stop, the columns (indices, in that order), as CSV lines."""
+def json_messages(block: np.ndarray, start: int, stop: int, columns: np.ndarray,
+                  keys: list[str]) -> list[bytes]:
+    """Rows start:stop, the columns (intp indices), as JSON objects with those keys; values
+    as the CSV writes them (9 significant digits), NaN/inf as null."""

@@ -1,5 +1,5 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True
-"""Fast CSV formatting of float blocks (the recorder writes every cycle's row).
+"""Fast CSV (and JSON message) formatting of float blocks (the recorder writes every cycle's row).
 
 Numbers are written with 9 significant digits (relative error below 5e-9), in plain decimal
 notation for magnitudes in [1e-5, 1e9) and in scientific notation otherwise (``1.5e-7``,
@@ -327,3 +327,49 @@ def format_columns(const double[:, ::1] block, Py_ssize_t start, Py_ssize_t stop
     cdef Py_ssize_t n = format_into(out, block, start, stop,
                                     np.asarray(columns, dtype=np.intp).reshape(-1))
     return bytes(memoryview(out)[:n])
+
+
+def json_messages(const double[:, ::1] block, Py_ssize_t start, Py_ssize_t stop,
+                  const Py_ssize_t[::1] columns, list keys):
+    """Rows ``start:stop``, the columns ``columns`` (intp indices), as a list of JSON objects
+    (bytes) ``{"k0":v0,...}`` with the names ``keys``: the values as the CSV writes them (9
+    significant digits, valid JSON numbers), NaN/inf as ``null`` (JSON has neither)."""
+    cdef Py_ssize_t ncol = columns.shape[0], i, j, n, klen, cap = 2
+    if len(keys) != ncol:
+        raise ValueError(f"{len(keys)} keys for {ncol} columns")
+    for j in range(ncol):
+        if not 0 <= columns[j] < block.shape[1]:
+            raise IndexError(f"column {columns[j]} outside the block's {block.shape[1]} columns")
+    if not 0 <= start <= stop <= block.shape[0]:
+        raise IndexError(f"rows {start}:{stop} outside the block's {block.shape[0]} rows")
+    # the key prefixes '{"k0":' and ',"kj":', made once
+    cdef bytes joined = b"".join([(("{" if j == 0 else ",") + '"' + str(keys[j]) + '":').encode()
+                                  for j in range(ncol)])
+    cdef Py_ssize_t[::1] ends = np.cumsum([len(str(k)) + 4 for k in keys], dtype=np.intp) \
+        if ncol else np.zeros(0, dtype=np.intp)
+    cap += len(joined) + ncol * VALUE_BYTES
+    cdef bytearray scratch = bytearray(cap)
+    cdef unsigned char[::1] sview = scratch
+    cdef char* buf = <char*>&sview[0]
+    cdef const char* keytext = joined
+    cdef list out = []
+    cdef double v
+    cdef Py_ssize_t k0
+    for i in range(start, stop):
+        n = 0
+        k0 = 0
+        for j in range(ncol):
+            klen = ends[j] - k0
+            memcpy(buf + n, keytext + k0, klen)
+            n += klen
+            k0 = ends[j]
+            v = block[i, columns[j]]
+            if isfinite(v):
+                n += format_double(buf + n, v)
+            else:
+                memcpy(buf + n, b"null", 4)
+                n += 4
+        buf[n] = 125  # '}'
+        n += 1
+        out.append(buf[:n])
+    return out

@@ -116,38 +116,62 @@ STREAM_CYCLES = 250
 
 
 class SampleStream:
-    """``samples.csv`` written as the run goes: the header at once, then the rows recorded so
-    far every :data:`STREAM_CYCLES` cycles (formatted by :mod:`hil._csvfmt`, as the single-axis
-    recorder writes: 9 significant digits, NaN/inf as empty fields) and the rest at the end, so
-    a process killed outright loses at most the last block."""
+    """The recording written as the run goes: the rows recorded so far every
+    :data:`STREAM_CYCLES` cycles and the rest at the end, so a process killed outright loses
+    at most the last block. ``fmt`` (``recording.format``): ``csv``, ``samples.csv`` with its
+    header at once (formatted by :mod:`hil._csvfmt`, as the single-axis recorder writes: 9
+    significant digits, NaN/inf as empty fields); ``parquet``, one ``samples.parquet`` (exact,
+    the single-axis recorder's writer over the bilateral columns); ``mcap``, one
+    ``samples.mcap`` (the topics of :func:`hil.outputs.channels.bilateral_layout`). ``header``
+    (name, sample time) goes into an MCAP's start event."""
 
-    def __init__(self, path: Path, rec: np.ndarray) -> None:
+    def __init__(self, path: Path, rec: np.ndarray, fmt: str = "csv",
+                 header: dict | None = None) -> None:
         self.path = path
         self.rec = rec
         self.written = 0
         self._cols = np.arange(rec.shape[1], dtype=np.intp)
         self._buf = bytearray()
-        self._fh: BinaryIO | None = open(path, "wb")  # noqa: SIM115 (closed by close())
-        self._fh.write((",".join(bl.COLUMNS) + "\n").encode())
-        self._fh.flush()
+        self._fh: BinaryIO | None = None
+        self._sink: Any = None
+        if fmt == "csv":
+            self._fh = open(path, "wb")  # noqa: SIM115 (closed by close())
+            self._fh.write((",".join(bl.COLUMNS) + "\n").encode())
+            self._fh.flush()
+        else:
+            from hil.outputs.channels import bilateral_layout
+            from hil.recorder import make_sink
+
+            self._sink = make_sink(path.parent, fmt, dict(header or {}, kind="bilateral"),
+                                   layout=bilateral_layout())
 
     def write(self, rows: int) -> None:
         """Append rows ``written:rows`` of the recording and hand them to the OS."""
-        if rows <= self.written or self._fh is None:
+        if rows <= self.written:
             return
-        n = format_into(self._buf, self.rec, self.written, rows, self._cols)
-        self._fh.write(memoryview(self._buf)[:n])
-        self._fh.flush()
+        if self._sink is not None:
+            self._sink.write(self.rec, self.written, rows)
+            self._sink.flush()
+        elif self._fh is not None:
+            n = format_into(self._buf, self.rec, self.written, rows, self._cols)
+            self._fh.write(memoryview(self._buf)[:n])
+            self._fh.flush()
+        else:
+            return
         self.written = rows
 
-    def close(self, rows: int) -> None:
-        if self._fh is None:
+    def close(self, rows: int, summary: dict | None = None) -> None:
+        if self._fh is None and self._sink is None:
             return
         try:
             self.write(rows)
         finally:
-            self._fh.close()
-            self._fh = None
+            if self._fh is not None:
+                self._fh.close()
+                self._fh = None
+            if self._sink is not None:
+                sink, self._sink = self._sink, None
+                sink.close(summary)
 
 
 def write_samples(path: Path, rec: np.ndarray) -> None:
@@ -317,7 +341,8 @@ def _stop_drives(drives: dict) -> None:
 def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None, *,
                   drives: tuple | None = None, handle_signals: bool = False,
                   clock: Any = None) -> BilateralRunResult:
-    """Run a bilateral scenario; with ``out_dir`` write samples.csv and run.json there.
+    """Run a bilateral scenario; with ``out_dir`` write the samples (``recording.format``: see
+    :class:`SampleStream`) and run.json there.
 
     ``drives`` overrides the (master, slave) drives the files name; ``clock`` a clock to pace
     the cycles with instead of the configured one (tests). Whatever ends the run (completed,
@@ -337,7 +362,11 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         try:
-            stream = SampleStream(Path(out_dir) / "samples.csv", loop.rec)
+            from hil.recorder import SAMPLES_FILE
+
+            fmt = cfg.recording.format
+            stream = SampleStream(Path(out_dir) / SAMPLES_FILE[fmt], loop.rec, fmt,
+                                  {"name": loaded.name, "sample_time_s": ts})
         except BaseException:
             _stop_drives(raw)  # built, not opened: their buses let go
             raise
@@ -420,7 +449,9 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
         summary = _summary(loaded, loop, res.rec, outcome, reason, failed, wall, clock, arming,
                            rt_warnings, watched)
         if stream is not None:
-            stream.close(len(res.rec))
+            from hil.recorder import sanitize
+
+            stream.close(len(res.rec), sanitize(summary))
         if out_dir is not None:
             out = Path(out_dir)
             (out / "run.json").write_text(json.dumps(summary, indent=2, default=_json_default,

@@ -322,8 +322,9 @@ class RealtimeConfig:
 class RecordingConfig:
     flush_interval_s: float = num(0.5, 0.0, lo_open=True, hi=1.0, unit="s")
     plots: bool = True
-    #: samples.csv + diagnostics.csv, or one compact samples.parquet (all columns)
-    format: Literal["csv", "parquet"] = "csv"
+    #: samples.csv + diagnostics.csv, one compact samples.parquet (all columns), or one
+    #: samples.mcap (all columns, for Foxglove and the tools that open MCAP)
+    format: Literal["csv", "parquet", "mcap"] = "csv"
 
 
 @dataclass(frozen=True)

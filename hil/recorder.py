@@ -9,6 +9,9 @@ Formats (``recording.format``):
 - ``csv``: ``samples.csv`` (:data:`COLUMNS`) and ``diagnostics.csv`` (t and
   :data:`EXTRA_COLUMNS`), 9 significant digits, empty fields for NaN. A process killed with
   SIGKILL loses at most the rows of one flush interval.
+- ``mcap``: one ``samples.mcap`` (:mod:`hil.outputs.mcap_file`): every column, exact, as JSON
+  messages on the topics of :mod:`hil.outputs.channels`, for Foxglove and the other tools
+  that open MCAP. A killed process loses the chunk being filled (a few thousand rows).
 - ``parquet``: one ``samples.parquet`` with every column (:data:`ALL_COLUMNS`, float64, exact,
   byte-stream split + zstd, about 3x smaller than the CSV pair), written through
   ``pyarrow.parquet.ParquetWriter`` as the run goes, in row groups of
@@ -38,6 +41,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -47,8 +51,11 @@ from hil._cycle import ALL_COLUMNS, COLUMNS, EXTRA_COLUMNS
 SAMPLES = "samples.csv"
 DIAGNOSTICS = "diagnostics.csv"
 PARQUET = "samples.parquet"
+MCAP = "samples.mcap"
 RUN_JSON = "run.json"
-FORMATS = ("csv", "parquet")
+FORMATS = ("csv", "parquet", "mcap")
+#: the samples file of each format
+SAMPLES_FILE = {"csv": SAMPLES, "parquet": PARQUET, "mcap": MCAP}
 KEEP = ("t", "x", "x_ref", "rtt_true", "rtt_est", "rtt_corr", "f_ext", "f_ext_est", "fwd_age",
         "lateness_s")
 _INDEX = {name: i for i, name in enumerate(ALL_COLUMNS)}
@@ -120,7 +127,7 @@ class _CsvSink:
         self.samples.flush()
         self.diag.flush()
 
-    def close(self) -> None:
+    def close(self, summary: dict | None = None) -> None:
         self.samples.close()
         self.diag.close()
 
@@ -130,16 +137,16 @@ class _ParquetSink:
     group per flush would make the footer, held in memory until the file is closed, grow by
     a few KiB per flush)."""
 
-    def __init__(self, out_dir: Path) -> None:
+    def __init__(self, out_dir: Path, columns: Sequence[str] = ALL_COLUMNS) -> None:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
         self.pa = pa
-        self.schema = pa.schema([(name, pa.float64()) for name in ALL_COLUMNS])
+        self.schema = pa.schema([(name, pa.float64()) for name in columns])
         # byte-stream split + zstd: 3x smaller than the CSV files, and exact
         self.writer = pq.ParquetWriter(out_dir / PARQUET, self.schema, compression="zstd",
                                        use_dictionary=False, use_byte_stream_split=True)
-        self.buf = np.empty((PARQUET_ROW_GROUP, len(ALL_COLUMNS)))
+        self.buf = np.empty((PARQUET_ROW_GROUP, len(columns)))
         self.n = 0
 
     def write(self, rec: np.ndarray, r0: int, r1: int) -> None:
@@ -163,15 +170,35 @@ class _ParquetSink:
     def flush(self) -> None:
         pass
 
-    def close(self) -> None:
+    def close(self, summary: dict | None = None) -> None:
         self._row_group()
         self.writer.close()
+
+
+def make_sink(out_dir: Path, fmt: str, header: dict, layout=None):
+    """The writer of ``fmt`` into ``out_dir`` for rows of ``layout`` (a
+    :class:`hil.outputs.channels.Layout`; default the single-axis one); ``header`` (run.json's
+    start: name, sample time, reason codes) goes into an MCAP's start event."""
+    if fmt == "csv":
+        if layout is not None and layout.kind != "single_axis":
+            raise ValueError(f"recording.format csv: this writer is the single-axis one, not "
+                             f"{layout.kind}")
+        return _CsvSink(out_dir)
+    if fmt == "parquet":
+        return _ParquetSink(out_dir, ALL_COLUMNS if layout is None else layout.columns)
+    from hil.outputs.channels import single_axis_layout
+    from hil.outputs.mcap_file import McapSink
+
+    detail = {k: header[k] for k in ("sample_time_s", "est_reason_codes", "drive", "kind",
+                                     "started_unix") if k in header}
+    return McapSink(out_dir / MCAP, layout or single_axis_layout(), str(header.get("name", "")),
+                    sanitize(detail))
 
 
 class Recorder:
     """Streams record-buffer rows to the recording and to ``on_block(rows)``.
 
-    ``fmt`` is ``csv`` or ``parquet``; ``on_block`` gets each contiguous run of rows (columns
+    ``fmt`` is ``csv``, ``parquet`` or ``mcap``; ``on_block`` gets each contiguous run of rows (columns
     :data:`ALL_COLUMNS`, a view valid during the call) in cycle order.
     """
 
@@ -185,7 +212,7 @@ class Recorder:
         self.rows_written = 0
         self._kept: dict[str, list[np.ndarray]] | None = (
             {name: [] for name in KEEP} if self.out_dir is None else None)
-        self._sink: _ParquetSink | _CsvSink | None = None
+        self._sink: Any = None
         self.last_flush_wall = time.monotonic()
 
     @property
@@ -193,13 +220,13 @@ class Recorder:
         """The samples file of this recording (None without a directory)."""
         if self.out_dir is None:
             return None
-        return self.out_dir / (PARQUET if self.fmt == "parquet" else SAMPLES)
+        return self.out_dir / SAMPLES_FILE[self.fmt]
 
     def open(self, header: dict) -> None:
         if self.out_dir is None:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self._sink = _ParquetSink(self.out_dir) if self.fmt == "parquet" else _CsvSink(self.out_dir)
+        self._sink = make_sink(self.out_dir, self.fmt, header)
         write_json_atomic(self.out_dir / RUN_JSON, sanitize(dict(header, outcome="running")))
 
     def append(self, rec: np.ndarray, start_k: int, stop_k: int) -> None:
@@ -234,7 +261,7 @@ class Recorder:
 
     def close(self, summary: dict) -> None:
         if self._sink is not None:
-            self._sink.close()
+            self._sink.close(sanitize(summary))
         self._sink = None
         if self.out_dir is not None:
             write_json_atomic(self.out_dir / RUN_JSON, sanitize(summary))
@@ -291,7 +318,8 @@ def read_samples(run_dir: str | os.PathLike, columns=None,
 
 def read_recording(run_dir: str | os.PathLike, columns=None,
                    max_rows: int | None = None, known: Sequence[str] = ALL_COLUMNS) -> Recording:
-    """Read ``samples.parquet`` or ``samples.csv`` (+ ``diagnostics.csv``) and ``run.json``.
+    """Read ``samples.parquet``, ``samples.csv`` (+ ``diagnostics.csv``) or ``samples.mcap``
+    (the first of them found) and ``run.json``.
 
     ``columns``: names to read (default all); ``max_rows``: decimate to at most about that
     many rows (min/max buckets); ``known``: the columns a header may hold (a bilateral
@@ -323,8 +351,11 @@ def read_recording(run_dir: str | os.PathLike, columns=None,
                     m = min(n, dcols[name].size)
                     out[:m] = dcols[name][:m]
                     cols[name] = out
+    elif (run_dir / MCAP).is_file():
+        cols, rows, bucket, cut = _read_mcap(run_dir / MCAP, want, max_rows, warnings)
     else:
-        raise RecordingError(f"{run_dir}: no {SAMPLES} or {PARQUET} (not a recording directory)")
+        raise RecordingError(f"{run_dir}: no {SAMPLES}, {PARQUET} or {MCAP} (not a recording "
+                             f"directory)")
     if meta.get("outcome") == "running" or cut:
         truncated = True
     return Recording(cols, meta, truncated, warnings, rows, bucket)
@@ -571,3 +602,34 @@ def _read_parquet(path: Path, want, max_rows, warnings):
         dec.add({name: batch.column(i).to_numpy(zero_copy_only=False)
                  for i, name in enumerate(batch.schema.names)})
     return dec.result(), dec.rows, dec.bucket, False
+
+
+def _read_mcap(path: Path, want, max_rows, warnings):
+    """samples.mcap, streamed a block of rows at a time: (columns, rows, bucket, cut?). The
+    decimation bucket comes from the rows the file's statistics count (one pass)."""
+    from hil.outputs.mcap_file import read_mcap
+
+    bucket = _bucket_for(_mcap_rows(path), max_rows)
+    dec = _Decimator(bucket)
+    _, rows, cut, warn = read_mcap(path, want, on_block=dec.add)
+    warnings.extend(warn)
+    return dec.result(), rows, bucket, cut
+
+
+def _mcap_rows(path: Path) -> int:
+    """Rows of a finished samples.mcap from its summary (messages on /samples); 0 when the
+    file has no summary (killed: read without decimation)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except (McapError, EOFError, ValueError, OSError):
+        return 0
+    if summary is None or summary.statistics is None:
+        return 0
+    for cid, ch in summary.channels.items():
+        if ch.topic == "/samples":
+            return int(summary.statistics.channel_message_counts.get(cid, 0))
+    return 0

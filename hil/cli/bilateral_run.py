@@ -82,7 +82,9 @@ def maybe_run(args) -> int | None:
         print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "
               f"{t['lateness_p99_s'] * 1e6:.0f} us, max {t['lateness_max_s'] * 1e6:.0f} us, "
               f"missed cycles {t['missed_cycles']}")
-    print(f"  recording: {out / 'samples.csv'}")
+    from hil.recorder import SAMPLES_FILE
+
+    print(f"  recording: {out / SAMPLES_FILE[loaded.cfg.recording.format]}")
     print(f"  summary:   {out / 'run.json'}")
     if loaded.cfg.recording.plots and not args.no_plots and res.rec.size:
         files = plot_bilateral(out)

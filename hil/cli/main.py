@@ -8,7 +8,8 @@ from __future__ import annotations
 import signal
 import sys
 
-VERBS = ("run", "check", "scenarios", "plot", "servo", "hub", "sweep", "probe", "identify")
+VERBS = ("run", "check", "scenarios", "plot", "export", "servo", "hub", "sweep", "probe",
+         "identify")
 EXIT_INTERNAL = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130

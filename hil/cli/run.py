@@ -9,7 +9,7 @@ from hil.cli.common import BadInput, add_config_args, load, session_exit
 
 #: what a recording directory holds; ``--force`` removes exactly these before a new run
 RECORDING_FILES = ("samples.csv", "diagnostics.csv", "samples.parquet", "diagnostics.parquet",
-                   "run.json", "run.json.tmp")
+                   "samples.mcap", "report.html", "run.json", "run.json.tmp")
 RUNS_DIR = Path("runs")
 
 
@@ -142,6 +142,7 @@ def report(cfg, result, out: Path) -> None:
             print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "
                   f"{t['lateness_p99_s'] * 1e6:.0f} us, max {t['lateness_max_s'] * 1e6:.0f} us, "
                   f"missed cycles {t['missed_cycles']}")
-    samples = "samples.parquet" if cfg.recording.format == "parquet" else "samples.csv"
-    print(f"  recording: {out / samples}")
+    from hil.recorder import SAMPLES_FILE
+
+    print(f"  recording: {out / SAMPLES_FILE[cfg.recording.format]}")
     print(f"  summary:   {out / 'run.json'}")

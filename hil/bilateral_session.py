@@ -216,7 +216,7 @@ class _Pacer:
     period), for the watchdog."""
 
     def __init__(self, clock: Any, ts: float, loop: Any = None,
-                 stream: SampleStream | None = None) -> None:
+                 stream: SampleStream | None = None, live: Any = None) -> None:
         self.clock = clock
         self.host_slack = HOST_STALL_FRACTION * ts
         self.signal: int | None = None
@@ -224,6 +224,9 @@ class _Pacer:
         self.loop = loop
         self.stream = stream
         self._next_write = STREAM_CYCLES
+        # the live view (hil.outputs.live.LiveView): the last row every live.every cycles
+        self.live = live
+        self._next_live = 1 if live is not None else 1 << 62
 
     def __call__(self) -> bool:
         if self.signal is not None:
@@ -235,6 +238,11 @@ class _Pacer:
         if self.stream is not None and self.loop.rows >= self._next_write:
             self.stream.write(self.loop.rows)
             self._next_write = self.loop.rows + STREAM_CYCLES
+        rows = self.loop.rows if self.loop is not None else 0
+        if rows >= self._next_live:  # never waits: a copy into the view's bounded queue
+            self.live.offer(self.loop.rec[rows - 1])
+            every = self.live.every
+            self._next_live = ((rows - 1) // every + 1) * every + 1
         return False
 
 
@@ -340,12 +348,13 @@ def _stop_drives(drives: dict) -> None:
 
 def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None, *,
                   drives: tuple | None = None, handle_signals: bool = False,
-                  clock: Any = None) -> BilateralRunResult:
+                  clock: Any = None, live: Any = None) -> BilateralRunResult:
     """Run a bilateral scenario; with ``out_dir`` write the samples (``recording.format``: see
     :class:`SampleStream`) and run.json there.
 
     ``drives`` overrides the (master, slave) drives the files name; ``clock`` a clock to pace
-    the cycles with instead of the configured one (tests). Whatever ends the run (completed,
+    the cycles with instead of the configured one (tests); ``live`` a
+    :class:`hil.outputs.live.LiveView` to publish the run on. Whatever ends the run (completed,
     a safety stop, a drive error or fault on either axis, its watchdog, a signal, an exception
     in open/enable of either drive) both drives are disabled and closed and the rows recorded
     so far are written; the reason names the drive that stopped it.
@@ -370,7 +379,12 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
         except BaseException:
             _stop_drives(raw)  # built, not opened: their buses let go
             raise
-    pacer = _Pacer(clock, ts, loop, stream)
+    if live is not None:
+        from hil.outputs.channels import bilateral_layout
+
+        live.begin(bilateral_layout(), ts, {"sample_time_s": ts, "clock": cfg.clock,
+                                            "kind": "bilateral"})
+    pacer = _Pacer(clock, ts, loop, stream, live)
     watched = {role: _Watched(raw[role], role, axis.safety.watchdog_cycles, pacer)
                for role, axis in (("master", loaded.master), ("slave", loaded.slave))}
     loop.m.drive, loop.s.drive = watched["master"], watched["slave"]
@@ -448,6 +462,8 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
             res = bl.BilateralResult(outcome, reason, loop.rows, loop.rec[:loop.rows])
         summary = _summary(loaded, loop, res.rec, outcome, reason, failed, wall, clock, arming,
                            rt_warnings, watched)
+        if live is not None:
+            summary["live"] = live.finish(outcome, reason, len(res.rec) * ts)
         if stream is not None:
             from hil.recorder import sanitize
 

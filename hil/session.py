@@ -260,8 +260,10 @@ class Session:
     def __init__(self, cfg: RunConfig, *, out_dir: str | Path | None = None,
                  drive: Drive | None = None, progress: bool = False, status: bool = False,
                  handle_signals: bool = False, drive_kwargs: dict | None = None,
-                 clock=None) -> None:
+                 clock=None, live=None) -> None:
         self.cfg = cfg
+        #: a :class:`hil.outputs.live.LiveView` to publish the session on (None: none)
+        self.live = live
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.drive = drive if drive is not None else open_drive(cfg, **(drive_kwargs or {}))
         self.progress = progress
@@ -372,6 +374,12 @@ class Session:
         wall0 = time.perf_counter()
         bar = _Progress(cfg.cycles, ts, enabled=self.progress, status=self.status)
         self.recorder.open(self._header())
+        if self.live is not None:
+            from hil.outputs.channels import single_axis_layout
+
+            self.live.begin(single_axis_layout(), ts, {
+                "sample_time_s": ts, "est_reason_codes": dict(enumerate(REASONS)),
+                "drive": self.drive.kind, "clock": cfg.clock})
         try:
             self._phase = "open"
             self.drive.open()
@@ -416,6 +424,8 @@ class Session:
                 self.recorder.append(self.rec, loop.flushed, k)
             bar.close()
         summary = self._summary(outcome, stop_reason, k, wall, clock, rt_warnings)
+        if self.live is not None:
+            summary["live"] = self.live.finish(outcome, stop_reason, k * ts)
         self.recorder.close(summary)
         return RunResult(outcome, stop_reason, summary, self.out_dir, self.recorder.columns())
 
@@ -466,6 +476,10 @@ class Session:
             return self._cycles_in_blocks(bar, flush_every)
         lateness = 0.0
         missed = 0
+        live = self.live
+        live_every = live.every if live is not None else 0
+        live_next = 0 if live is not None else n + 1  # the next cycle index to offer
+        rows = rec.shape[0]
         while core.k < n:
             if self._signal is not None:
                 raise Interrupted(self._signal)
@@ -487,6 +501,9 @@ class Session:
             loop.last_f = cycle(fb.position_m, fb.contact_force_N, fb.fresh, lateness)
             command(loop.last_f)
             k = core.k
+            if k > live_next:  # the row of cycle k - 1 to the live view (never waits)
+                live.offer(rec[(k - 1) % rows])
+                live_next = ((k - 1) // live_every + 1) * live_every
             if core.stopped:
                 reason = STOP_REASONS.get(core.stop_code, "safety")
                 if core.stop_code == STOP_POSITION:
@@ -521,6 +538,8 @@ class Session:
                 raise Interrupted(self._signal)
             k0 = core.k
             f = drive.run_block(core, min(n, loop.flushed + flush_every))  # type: ignore[attr-defined]  # DirectDrive
+            if self.live is not None:
+                self.live.offer_range(rec, k0, core.k)
             if core.k > k0:
                 loop.last_f = f
                 loop.watch.fresh()

@@ -47,16 +47,20 @@ def maybe_run(args) -> int | None:
     if loaded is None:
         return None
     from hil.bilateral_session import plot_bilateral, run_bilateral
-    from hil.cli.run import default_out, prepare_out
+    from hil.cli.run import default_out, prepare_out, start_live
 
     if getattr(args, "can_log", None):
         raise BadInput("--can-log needs a canopen drive")
     out = Path(args.out) if args.out else default_out(loaded.name)
     prepare_out(out, args.force)
+    live = start_live(args, loaded.name)
     try:
-        res = run_bilateral(loaded, out, handle_signals=True)
+        res = run_bilateral(loaded, out, handle_signals=True, live=live)
     except (ValueError, OSError) as exc:  # a drive that cannot be built (its port, ...)
         raise BadInput(str(exc)) from None
+    finally:
+        if live is not None:
+            live.close()
     m = res.summary["metrics"]
     print(f"{loaded.name}: {res.outcome}" + (f" ({res.stop_reason})" if res.stop_reason else ""))
 

@@ -24,6 +24,13 @@ def register(sub) -> None:
     p.add_argument("--realtime", action="store_true", help="run on the wall clock")
     p.add_argument("--can-log", metavar="FILE",
                    help="log CAN frames (" + " ".join(sorted(can_log_suffixes())) + ", or .gz)")
+    p.add_argument("--live", nargs="?", const="", default=None, metavar="ADDR",
+                   help="publish the session while it runs (Foxglove WebSocket) on ADDR "
+                        "(HOST[:PORT]; default 127.0.0.1 and a free port, printed)")
+    p.add_argument("--live-rate", type=float, default=None, metavar="HZ",
+                   help="rows a second of session time the live view sends (default 50)")
+    p.add_argument("--live-allow-remote", action="store_true",
+                   help="let --live listen on an address other than loopback")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -87,13 +94,37 @@ def check_can_log(path: str) -> None:
         raise BadInput(f"--can-log {path}: not writable")
 
 
+def start_live(args, name: str):
+    """The live view ``--live`` asks for (started, its address printed), or None."""
+    if args.live is None:
+        if args.live_rate is not None or args.live_allow_remote:
+            raise BadInput("--live-rate and --live-allow-remote go with --live")
+        return None
+    from hil.outputs.live import DEFAULT_RATE_HZ, LiveError, LiveView, parse_address
+
+    try:
+        live = LiveView(parse_address(args.live),
+                        DEFAULT_RATE_HZ if args.live_rate is None else args.live_rate,
+                        allow_remote=args.live_allow_remote, name=name)
+    except LiveError as exc:
+        raise BadInput(str(exc)) from None
+    print(f"live view: {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
+          f"{live.rate_hz:g} Hz)", flush=True)
+    return live
+
+
 def run(args) -> int:
     from hil.cli.bilateral_run import maybe_run
-    from hil.session import Session
 
     bilateral = maybe_run(args)  # a two-axis scenario (drives: {master, slave})
     if bilateral is not None:
         return bilateral
+    return _run_single(args)
+
+
+def _run_single(args) -> int:
+    from hil.session import Session
+
     extra = ["clock=realtime"] if args.realtime else []
     cfg = load(args, extra, drive_file=args.drive)
     out = Path(args.out) if args.out else default_out(cfg.name)
@@ -104,13 +135,18 @@ def run(args) -> int:
         check_can_log(args.can_log)
         kwargs["can_log"] = args.can_log
     prepare_out(out, args.force)
+    live = start_live(args, cfg.name)
     try:
-        session = Session(cfg, out_dir=out, progress=not args.quiet,
-                          status=cfg.clock == "realtime" and not args.quiet,
-                          handle_signals=True, drive_kwargs=kwargs)
-    except (ValueError, OSError) as exc:
-        raise BadInput(str(exc)) from None
-    result = session.run()
+        try:
+            session = Session(cfg, out_dir=out, progress=not args.quiet,
+                              status=cfg.clock == "realtime" and not args.quiet,
+                              handle_signals=True, drive_kwargs=kwargs, live=live)
+        except (ValueError, OSError) as exc:
+            raise BadInput(str(exc)) from None
+        result = session.run()
+    finally:
+        if live is not None:
+            live.close()
     report(cfg, result, out)
     if cfg.recording.plots and not args.no_plots:
         from hil.plots import plot_run
@@ -146,3 +182,7 @@ def report(cfg, result, out: Path) -> None:
 
     print(f"  recording: {out / SAMPLES_FILE[cfg.recording.format]}")
     print(f"  summary:   {out / 'run.json'}")
+    lv = s.get("live")
+    if lv:
+        print(f"  live view: {lv['rows_published']} rows published, {lv['dropped_queue_full']} "
+              f"dropped (queue full), {lv['dropped_behind']} dropped (faster than real time)")

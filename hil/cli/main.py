@@ -8,7 +8,7 @@ from __future__ import annotations
 import signal
 import sys
 
-VERBS = ("run", "check", "scenarios", "plot", "export", "servo", "hub", "sweep", "probe",
+VERBS = ("run", "check", "scenarios", "plot", "export", "report", "servo", "hub", "sweep", "probe",
          "identify")
 EXIT_INTERNAL = 1
 EXIT_BAD_INPUT = 2

@@ -94,7 +94,10 @@ def hil_run(out: str, extra: list[str], live: bool) -> dict:
 
 def realtime(seconds: float, repeats: int, tmp: str) -> tuple[list, list, list]:
     base, live, counts = [], [], []
-    extra = ["--realtime", "--set", f"duration_s={seconds}"]
+    # as bench/realtime_session.py runs it: the echo measures the round trip exactly across
+    # the host's stalls, the drift correction removes the offset a stall leaves
+    extra = ["--realtime", "--set", f"duration_s={seconds}", "--set",
+             "controller.delay_source=fused", "--set", "controller.drift_cutoff_rad_s=1.0"]
     # the live run first: the client takes a moment to connect; it would wait otherwise
     for i in range(repeats):
         for on in (True, False):

@@ -143,6 +143,19 @@ def lockstep_inprocess(seconds: float, repeats: int) -> tuple[list, list]:
     return base, live
 
 
+def realtime_mcap(seconds: float, repeats: int, tmp: str) -> tuple[list, list]:
+    """Real-time lateness p99 recording CSV against recording MCAP (no live view), alternated."""
+    out: dict[str, list] = {"csv": [], "mcap": []}
+    for i in range(repeats):
+        for fmt in ("csv", "mcap"):
+            meta = hil_run(os.path.join(tmp, f"rtm-{fmt}-{i}"), [
+                "--realtime", "--set", f"duration_s={seconds}", "--set",
+                f"recording.format={fmt}", "--set", "controller.delay_source=fused", "--set",
+                "controller.drift_cutoff_rad_s=1.0"], False)
+            out[fmt].append((meta["timing"]["lateness_p99_s"], meta["timing"]["missed_cycles"]))
+    return out["csv"], out["mcap"]
+
+
 def sizes(seconds: float, tmp: str) -> tuple[int, int, float, float]:
     out = {}
     for fmt in ("parquet", "mcap"):
@@ -164,9 +177,23 @@ def main(argv=None) -> int:
     ap.add_argument("--short", type=float, default=1200.0)
     ap.add_argument("--long", type=float, default=4800.0)
     ap.add_argument("--skip-memory", action="store_true")
+    ap.add_argument("--only-rt-mcap", action="store_true",
+                    help="only the real-time CSV against MCAP recording comparison")
     args = ap.parse_args(argv)
     rows = []
     ok_all = True
+    if args.only_rt_mcap:
+        with tempfile.TemporaryDirectory() as tmp:
+            c, m = realtime_mcap(args.rt_seconds, args.repeats, tmp)
+        for name, runs in (("csv", c), ("mcap", m)):
+            rows.append([f"real time {args.rt_seconds:g} s recording {name}: lateness p99",
+                         " ".join(f"{p * 1e6:.0f}us" for p, _ in runs),
+                         "missed " + " ".join(str(n) for _, n in runs), ""])
+        rows.append(["  p99 ratio mcap / csv (medians)",
+                     f"{statistics.median(p for p, _ in m) / statistics.median(p for p, _ in c):.2f}",
+                     "(no target)", ""])
+        print(table(rows, ["measure", "value", "other", ""]))
+        return 0
     with tempfile.TemporaryDirectory() as tmp:
         base, live, counts = realtime(args.rt_seconds, args.repeats, tmp)
         b = statistics.median(p for p, _, _ in base)

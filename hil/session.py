@@ -51,6 +51,13 @@ HOST_STALL_FRACTION = 0.5
 HOST_STALL_FACTOR = 4
 #: lateness samples kept by the real-time clock (a ring: about 17 minutes at 1 kHz)
 LATENESS_CAPACITY = 1 << 20
+#: writing one MCAP row (three messages) costs about this much of the loop's thread [s]
+MCAP_ROW_COST_S = 8e-6
+#: in real time an MCAP flush takes at most this fraction of a period (rows written a few at a
+#: time instead of a burst of flush_interval_s of rows, which would miss cycles)
+MCAP_FLUSH_SHARE = 0.2
+#: ... but never fewer rows a flush than this (a flush has a fixed cost of its own)
+MCAP_FLUSH_MIN_ROWS = 8
 
 
 class Interrupted(Exception):
@@ -468,6 +475,9 @@ class Session:
         cfg, ts, n = self.cfg, self.cfg.sample_time_s, self.cfg.cycles
         core, drive, rec, recorder, loop = self.core, self.drive, self.rec, self.recorder, self._loop
         flush_every = max(1, min(rec.shape[0] // 2, int(cfg.recording.flush_interval_s / ts)))
+        if self._timed and cfg.recording.format == "mcap" and self.out_dir is not None:
+            flush_every = min(flush_every, max(MCAP_FLUSH_MIN_ROWS, int(
+                MCAP_FLUSH_SHARE * ts / MCAP_ROW_COST_S)))
         watchdog = cfg.safety.watchdog_cycles
         host_slack = HOST_STALL_FRACTION * ts
         sample, command, cycle = drive.sample, drive.command, core.cycle

@@ -201,3 +201,17 @@ def test_sweep_points_recorded_as_mcap(tmp_path, capsys):
         topics, _, _ = read_mcap_file(f)
         assert len(topics["/samples"][2]) == json.loads((f.parent / "run.json").read_text())[
             "cycles"]
+
+
+def test_realtime_mcap_has_every_cycle(tmp_path):
+    """In real time the MCAP rows are written a few at a time (hil.session.MCAP_FLUSH_*): the
+    file still holds one message per cycle and topic, in order."""
+    b = run(tmp_path, SINGLE, "mcap", "rt", "--realtime", "--set", "duration_s=1")
+    meta = json.loads((b / "run.json").read_text())
+    topics, _, _ = read_mcap_file(b / "samples.mcap")
+    for topic in ("/samples", "/estimator", "/status"):
+        msgs = topics[topic][2]
+        assert len(msgs) == meta["cycles"]
+        times = [ns for ns, _ in msgs]
+        assert times == sorted(times)
+        assert all(ns == int(round(m["t"] * 1e9)) for ns, m in msgs)

@@ -162,19 +162,6 @@ def bilateral_layout() -> Layout:
     ))
 
 
-def layout_for(columns: Sequence[str]) -> Layout:
-    """The layout whose columns are ``columns`` (a recording's header)."""
-    for make in (single_axis_layout, bilateral_layout):
-        lay = make()
-        if tuple(columns) == lay.columns:
-            return lay
-    # a subset (an older recording): the single-axis one when it knows every column
-    lay = single_axis_layout()
-    if set(columns) <= set(lay.columns):
-        return lay
-    return bilateral_layout()
-
-
 def encode_rows(rec: np.ndarray, r0: int, r1: int, topic: Topic) -> list[bytes]:
     """One JSON message of ``topic`` per row ``r0:r1`` of the record buffer ``rec``: the
     values as the CSV writes them (9 significant digits: the MCAP and the CSV hold the same

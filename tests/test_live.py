@@ -211,3 +211,14 @@ def test_lockstep_with_live_records_as_without(tmp_path, capsys):
     assert live["rows_offered"] == 100  # 2 s at 50 Hz of session time
     assert live["rows_offered"] == (live["rows_published"] + live["rows_without_client"]
                                     + live["dropped_queue_full"] + live["dropped_behind"])
+
+
+def test_bilateral_run_takes_the_live_view(tmp_path, capsys):
+    out = tmp_path / "b"
+    assert main(["run", "bilateral8-force-self-correcting", "--out", str(out), "--no-plots",
+                 "--quiet", "--set", "duration_s=2", "--live"]) == 0
+    assert capsys.readouterr().out.startswith("live view: ws://127.0.0.1:")
+    live = json.loads((out / "run.json").read_text())["live"]
+    assert live["rows_offered"] == 100 and live["errors"] == 0
+    assert live["rows_offered"] == (live["rows_published"] + live["rows_without_client"]
+                                    + live["dropped_queue_full"] + live["dropped_behind"])

@@ -128,38 +128,62 @@ STREAM_CYCLES = 250
 
 
 class SampleStream:
-    """``samples.csv`` written as the run goes: the header at once, then the rows recorded so
-    far every :data:`STREAM_CYCLES` cycles (formatted by :mod:`hil._csvfmt`, as the single-axis
-    recorder writes: 9 significant digits, NaN/inf as empty fields) and the rest at the end, so
-    a process killed outright loses at most the last block."""
+    """The recording written as the run goes: the rows recorded so far every
+    :data:`STREAM_CYCLES` cycles and the rest at the end, so a process killed outright loses
+    at most the last block. ``fmt`` (``recording.format``): ``csv``, ``samples.csv`` with its
+    header at once (formatted by :mod:`hil._csvfmt`, as the single-axis recorder writes: 9
+    significant digits, NaN/inf as empty fields); ``parquet``, one ``samples.parquet`` (exact,
+    the single-axis recorder's writer over the bilateral columns); ``mcap``, one
+    ``samples.mcap`` (the topics of :func:`hil.outputs.channels.bilateral_layout`). ``header``
+    (name, sample time) goes into an MCAP's start event."""
 
-    def __init__(self, path: Path, rec: np.ndarray) -> None:
+    def __init__(self, path: Path, rec: np.ndarray, fmt: str = "csv",
+                 header: dict | None = None) -> None:
         self.path = path
         self.rec = rec
         self.written = 0
         self._cols = np.arange(rec.shape[1], dtype=np.intp)
         self._buf = bytearray()
-        self._fh: BinaryIO | None = open(path, "wb")  # noqa: SIM115 (closed by close())
-        self._fh.write((",".join(bl.COLUMNS) + "\n").encode())
-        self._fh.flush()
+        self._fh: BinaryIO | None = None
+        self._sink: Any = None
+        if fmt == "csv":
+            self._fh = open(path, "wb")  # noqa: SIM115 (closed by close())
+            self._fh.write((",".join(bl.COLUMNS) + "\n").encode())
+            self._fh.flush()
+        else:
+            from hil.outputs.channels import bilateral_layout
+            from hil.recorder import make_sink
+
+            self._sink = make_sink(path.parent, fmt, dict(header or {}, kind="bilateral"),
+                                   layout=bilateral_layout())
 
     def write(self, rows: int) -> None:
         """Append rows ``written:rows`` of the recording and hand them to the OS."""
-        if rows <= self.written or self._fh is None:
+        if rows <= self.written:
             return
-        n = format_into(self._buf, self.rec, self.written, rows, self._cols)
-        self._fh.write(memoryview(self._buf)[:n])
-        self._fh.flush()
+        if self._sink is not None:
+            self._sink.write(self.rec, self.written, rows)
+            self._sink.flush()
+        elif self._fh is not None:
+            n = format_into(self._buf, self.rec, self.written, rows, self._cols)
+            self._fh.write(memoryview(self._buf)[:n])
+            self._fh.flush()
+        else:
+            return
         self.written = rows
 
-    def close(self, rows: int) -> None:
-        if self._fh is None:
+    def close(self, rows: int, summary: dict | None = None) -> None:
+        if self._fh is None and self._sink is None:
             return
         try:
             self.write(rows)
         finally:
-            self._fh.close()
-            self._fh = None
+            if self._fh is not None:
+                self._fh.close()
+                self._fh = None
+            if self._sink is not None:
+                sink, self._sink = self._sink, None
+                sink.close(summary)
 
 
 def write_samples(path: Path, rec: np.ndarray) -> None:
@@ -204,7 +228,7 @@ class _Pacer:
     period), for the watchdog."""
 
     def __init__(self, clock: Any, ts: float, loop: Any = None,
-                 stream: SampleStream | None = None) -> None:
+                 stream: SampleStream | None = None, live: Any = None) -> None:
         self.clock = clock
         self.host_slack = HOST_STALL_FRACTION * ts
         self.signal: int | None = None
@@ -212,6 +236,9 @@ class _Pacer:
         self.loop = loop
         self.stream = stream
         self._next_write = STREAM_CYCLES
+        # the live view (hil.outputs.live.LiveView): the last row every live.every cycles
+        self.live = live
+        self._next_live = 1 if live is not None else 1 << 62
 
     def __call__(self) -> bool:
         if self.signal is not None:
@@ -223,6 +250,11 @@ class _Pacer:
         if self.stream is not None and self.loop.rows >= self._next_write:
             self.stream.write(self.loop.rows)
             self._next_write = self.loop.rows + STREAM_CYCLES
+        rows = self.loop.rows if self.loop is not None else 0
+        if rows >= self._next_live:  # never waits: a copy into the view's bounded queue
+            self.live.offer(self.loop.rec[rows - 1])
+            every = self.live.every
+            self._next_live = ((rows - 1) // every + 1) * every + 1
         return False
 
 
@@ -328,11 +360,13 @@ def _stop_drives(drives: dict) -> None:
 
 def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None, *,
                   drives: tuple | None = None, handle_signals: bool = False,
-                  clock: Any = None) -> BilateralRunResult:
-    """Run a bilateral scenario; with ``out_dir`` write samples.csv and run.json there.
+                  clock: Any = None, live: Any = None) -> BilateralRunResult:
+    """Run a bilateral scenario; with ``out_dir`` write the samples (``recording.format``: see
+    :class:`SampleStream`) and run.json there.
 
     ``drives`` overrides the (master, slave) drives the files name; ``clock`` a clock to pace
-    the cycles with instead of the configured one (tests). Whatever ends the run (completed,
+    the cycles with instead of the configured one (tests); ``live`` a
+    :class:`hil.outputs.live.LiveView` to publish the run on. Whatever ends the run (completed,
     a safety stop, a drive error or fault on either axis, its watchdog, a signal, an exception
     in open/enable of either drive) both drives are disabled and closed and the rows recorded
     so far are written; the reason names the drive that stopped it.
@@ -349,11 +383,20 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         try:
-            stream = SampleStream(Path(out_dir) / "samples.csv", loop.rec)
+            from hil.recorder import SAMPLES_FILE
+
+            fmt = cfg.recording.format
+            stream = SampleStream(Path(out_dir) / SAMPLES_FILE[fmt], loop.rec, fmt,
+                                  {"name": loaded.name, "sample_time_s": ts})
         except BaseException:
             _stop_drives(raw)  # built, not opened: their buses let go
             raise
-    pacer = _Pacer(clock, ts, loop, stream)
+    if live is not None:
+        from hil.outputs.channels import bilateral_layout
+
+        live.begin(bilateral_layout(), ts, {"sample_time_s": ts, "clock": cfg.clock,
+                                            "kind": "bilateral"})
+    pacer = _Pacer(clock, ts, loop, stream, live)
     watched = {role: _Watched(raw[role], role, axis.safety.watchdog_cycles, pacer)
                for role, axis in (("master", loaded.master), ("slave", loaded.slave))}
     loop.m.drive, loop.s.drive = watched["master"], watched["slave"]
@@ -431,8 +474,12 @@ def run_bilateral(loaded: bl.LoadedBilateral, out_dir: str | Path | None = None,
             res = bl.BilateralResult(outcome, reason, loop.rows, loop.rec[:loop.rows])
         summary = _summary(loaded, loop, res.rec, outcome, reason, failed, wall, clock, arming,
                            rt_warnings, watched)
+        if live is not None:
+            summary["live"] = live.finish(outcome, reason, len(res.rec) * ts)
         if stream is not None:
-            stream.close(len(res.rec))
+            from hil.recorder import sanitize
+
+            stream.close(len(res.rec), sanitize(summary))
         if out_dir is not None:
             out = Path(out_dir)
             (out / "run.json").write_text(json.dumps(summary, indent=2, default=_json_default,

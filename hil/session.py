@@ -53,6 +53,13 @@ HOST_STALL_FRACTION = 0.5
 HOST_STALL_FACTOR = 4
 #: lateness samples kept by the real-time clock (a ring: about 17 minutes at 1 kHz)
 LATENESS_CAPACITY = 1 << 20
+#: writing one MCAP row (three messages) costs about this much of the loop's thread [s]
+MCAP_ROW_COST_S = 8e-6
+#: in real time an MCAP flush takes at most this fraction of a period (rows written a few at a
+#: time instead of a burst of flush_interval_s of rows, which would miss cycles)
+MCAP_FLUSH_SHARE = 0.2
+#: ... but never fewer rows a flush than this (a flush has a fixed cost of its own)
+MCAP_FLUSH_MIN_ROWS = 8
 
 
 class Interrupted(Exception):
@@ -275,12 +282,14 @@ class Session:
     def __init__(self, cfg: RunConfig, *, out_dir: str | Path | None = None,
                  drive: Drive | None = None, progress: bool = False, status: bool = False,
                  handle_signals: bool = False, drive_kwargs: dict | None = None,
-                 clock=None) -> None:
+                 clock=None, live=None) -> None:
         if cfg.link.transport != "emulated":
             raise ValueError(f"link.transport {cfg.link.transport}: this session runs the robot "
                              f"side in this process; a real link runs as two nodes "
                              f"(hil run as the master, hil robot at the drive)")
         self.cfg = cfg
+        #: a :class:`hil.outputs.live.LiveView` to publish the session on (None: none)
+        self.live = live
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.drive = drive if drive is not None else open_drive(cfg, **(drive_kwargs or {}))
         self.progress = progress
@@ -391,6 +400,12 @@ class Session:
         wall0 = time.perf_counter()
         bar = _Progress(cfg.cycles, ts, enabled=self.progress, status=self.status)
         self.recorder.open(self._header())
+        if self.live is not None:
+            from hil.outputs.channels import single_axis_layout
+
+            self.live.begin(single_axis_layout(), ts, {
+                "sample_time_s": ts, "est_reason_codes": dict(enumerate(REASONS)),
+                "drive": self.drive.kind, "clock": cfg.clock})
         try:
             self._phase = "open"
             self.drive.open()
@@ -435,6 +450,8 @@ class Session:
                 self.recorder.append(self.rec, loop.flushed, k)
             bar.close()
         summary = self._summary(outcome, stop_reason, k, wall, clock, rt_warnings)
+        if self.live is not None:
+            summary["live"] = self.live.finish(outcome, stop_reason, k * ts)
         self.recorder.close(summary)
         return RunResult(outcome, stop_reason, summary, self.out_dir, self.recorder.columns())
 
@@ -477,6 +494,9 @@ class Session:
         cfg, ts, n = self.cfg, self.cfg.sample_time_s, self.cfg.cycles
         core, drive, rec, recorder, loop = self.core, self.drive, self.rec, self.recorder, self._loop
         flush_every = max(1, min(rec.shape[0] // 2, int(cfg.recording.flush_interval_s / ts)))
+        if self._timed and cfg.recording.format == "mcap" and self.out_dir is not None:
+            flush_every = min(flush_every, max(MCAP_FLUSH_MIN_ROWS, int(
+                MCAP_FLUSH_SHARE * ts / MCAP_ROW_COST_S)))
         watchdog = cfg.safety.watchdog_cycles
         host_slack = HOST_STALL_FRACTION * ts
         sample, command, cycle = drive.sample, drive.command, core.cycle
@@ -485,6 +505,10 @@ class Session:
             return self._cycles_in_blocks(bar, flush_every)
         lateness = 0.0
         missed = 0
+        live = self.live
+        live_every = live.every if live is not None else 0
+        live_next = 0 if live is not None else n + 1  # the next cycle index to offer
+        rows = rec.shape[0]
         while core.k < n:
             if self._signal is not None:
                 raise Interrupted(self._signal)
@@ -506,6 +530,9 @@ class Session:
             loop.last_f = cycle(fb.position_m, fb.contact_force_N, fb.fresh, lateness)
             command(loop.last_f)
             k = core.k
+            if k > live_next:  # the row of cycle k - 1 to the live view (never waits)
+                live.offer(rec[(k - 1) % rows])
+                live_next = ((k - 1) // live_every + 1) * live_every
             if core.stopped:
                 reason = STOP_REASONS.get(core.stop_code, "safety")
                 if core.stop_code == STOP_POSITION:
@@ -540,6 +567,8 @@ class Session:
                 raise Interrupted(self._signal)
             k0 = core.k
             f = drive.run_block(core, min(n, loop.flushed + flush_every))  # type: ignore[attr-defined]  # DirectDrive
+            if self.live is not None:
+                self.live.offer_range(rec, k0, core.k)
             if core.k > k0:
                 loop.last_f = f
                 loop.watch.fresh()

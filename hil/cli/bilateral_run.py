@@ -103,17 +103,22 @@ def maybe_run(args) -> int | None:
     if loaded is None:
         return None
     from hil.bilateral_session import open_axes, plot_bilateral, run_bilateral
-    from hil.cli.run import default_out, prepare_out
+    from hil.cli.run import default_out, prepare_out, start_live
 
     logs = can_logs(loaded, args.can_log) if getattr(args, "can_log", None) else {}
     out = Path(args.out) if args.out else default_out(loaded.name)
     check_buses({f"drives.{role}": (getattr(loaded, role).drive,
                                     _drive_file(loaded, role)) for role in ("master", "slave")})
     prepare_out(out, args.force)
+    live = start_live(args, loaded.name)
     try:
-        res = run_bilateral(loaded, out, drives=open_axes(loaded, logs), handle_signals=True)
+        res = run_bilateral(loaded, out, drives=open_axes(loaded, logs), handle_signals=True,
+                            live=live)
     except (ValueError, OSError) as exc:  # a drive that cannot be built (its port, ...)
         raise BadInput(str(exc)) from None
+    finally:
+        if live is not None:
+            live.close()
     m = res.summary["metrics"]
     print(f"{loaded.name}: {res.outcome}" + (f" ({res.stop_reason})" if res.stop_reason else ""))
 
@@ -147,7 +152,9 @@ def maybe_run(args) -> int | None:
         print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "
               f"{t['lateness_p99_s'] * 1e6:.0f} us, max {t['lateness_max_s'] * 1e6:.0f} us, "
               f"missed cycles {t['missed_cycles']}")
-    print(f"  recording: {out / 'samples.csv'}")
+    from hil.recorder import SAMPLES_FILE
+
+    print(f"  recording: {out / SAMPLES_FILE[loaded.cfg.recording.format]}")
     print(f"  summary:   {out / 'run.json'}")
     for role, log in logs.items():
         print(f"  CAN log:   {log} ({role})")

@@ -15,8 +15,8 @@ import os
 import signal
 import sys
 
-VERBS = ("run", "check", "scenarios", "plot", "servo", "hub", "sweep", "probe", "identify",
-         "robot")
+VERBS = ("run", "check", "scenarios", "plot", "export", "report", "servo", "hub", "sweep", "probe",
+         "identify", "robot")
 EXIT_INTERNAL = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130

@@ -12,7 +12,8 @@ the process pool). Scores are on recorded truth (docs/bilateral.md "Metrics").
 
 Output in DIR: ``bilateral_fair.md`` (the rule, the grids, the gains each method chose, per
 architecture the best method per cell and each method's ratio to the best on force tracking
-and felt stiffness, stability), ``bilateral_fair_<architecture>.png`` (the same as heatmaps),
+and felt stiffness, stability; beside them, not ranked, the force tracking relative to the
+force's RMS), ``bilateral_fair_<architecture>.png`` (the same as heatmaps),
 ``bilateral_fair.json`` (every figure) and the sweeps' specs and tables under ``sweeps/``
 (``--tables``: elsewhere).
 
@@ -157,7 +158,8 @@ def spec_file(path: Path, name: str, arch: str, method_axis: dict, grid: dict, q
     return path
 
 
-COLS_BILATERAL = ("metrics.force_tracking_rms_N", "metrics.felt_stiffness_error",
+COLS_BILATERAL = ("metrics.force_tracking_rms_N", "metrics.force_tracking_rel_rms",
+                  "metrics.felt_stiffness_error",
                   "metrics.felt_stiffness_ratio", "metrics.peak_contact_force_N",
                   "metrics.max_penetration_m", "metrics.position_tracking_rms_m")
 COLS_FORCE = ("metrics.contact_force_error_rel", "metrics.contact_force_overshoot",
@@ -234,9 +236,10 @@ def evaluate(rows: list[dict], arch: str) -> dict:
         ok = r["outcome"] == "completed"
         if arch == "force":
             f = r["metrics.contact_force_error_rel"]
-            k = None
+            k = rel = None
         else:
             f = r["metrics.force_tracking_rms_N"]
+            rel = r.get("metrics.force_tracking_rel_rms")
             k = r["metrics.felt_stiffness_error"]
             k = max(k, STIFFNESS_FLOOR) if k is not None else None
         u = ref.get((r["method"],) + cell_of(r)[:2])
@@ -248,12 +251,13 @@ def evaluate(rows: list[dict], arch: str) -> dict:
                 pen = r["metrics.max_penetration_m"] / u["metrics.max_penetration_m"]
         cells.setdefault(cell_of(r), {})[r["method"]] = {
             "completed": ok, "force": f if ok else None, "stiffness": k if ok else None,
+            "force_rel": rel if ok else None,
             "peak_ratio": peak, "penetration_ratio": pen,
             "felt_stiffness_ratio": r.get("metrics.felt_stiffness_ratio") if ok else None,
             "overshoot": r.get("metrics.contact_force_overshoot") if ok else None,
             "settling_s": r.get("metrics.contact_force_settling_s") if ok else None}
     for per in cells.values():
-        for what in ("force", "stiffness"):
+        for what in ("force", "stiffness", "force_rel"):
             vals = [m[what] for m in per.values() if m[what] is not None]
             best = min(vals) if vals else None
             for m in per.values():
@@ -261,6 +265,9 @@ def evaluate(rows: list[dict], arch: str) -> dict:
                                       else None)
         done = [(m["force"], name) for name, m in per.items() if m["force"] is not None]
         per["_best"] = min(done)[1] if done else None
+        rel = [(m["force_rel"], name) for name, m in per.items()
+               if isinstance(m, dict) and m.get("force_rel") is not None]
+        per["_best_rel"] = min(rel)[1] if rel else None
     return cells
 
 
@@ -351,6 +358,49 @@ def report(arch: str, chosen: dict, cells: dict, names: list[str]) -> list[str]:
                 rows.append([name, row_label(*gr)] + [_fmt(cells[gr + (d,)][name][key])
                                                       for d in delays])
         md += md_table(header, rows)
+    if arch != "force":
+        md += relative_report(cells, names, grid_rows, delays)
+    return md
+
+
+def relative_report(cells: dict, names: list[str], grid_rows: list, delays: list) -> list[str]:
+    """The force tracking relative to the force's RMS (``force_tracking_rel_rms``, truth):
+    shown beside the ranking, not a ranking (that stays on the absolute error, as stated
+    before measuring). A loop that transmits little force has a small absolute error and a
+    small denominator alike; this figure and the felt stiffness tell such a loop apart."""
+    md = ["", "Force tracking relative to the force's RMS (`force_tracking_rel_rms` = "
+          "force tracking rms / rms of the wall's true force, recorded truth; shown beside "
+          "the ranking, which stays on the absolute error): the lowest per cell, then each "
+          "method's figure [%]; ✕ = safety stop:", ""]
+
+    def best_rel(c: dict) -> str:
+        b = c["_best_rel"]
+        return "✕" if b is None else f"{b} ({c[b]['force_rel'] * 100:.2g} %)"
+
+    md += md_table(["wall \\ round trip"] + delays,
+                   [[row_label(*gr)] + [best_rel(cells[gr + (d,)]) for d in delays]
+                    for gr in grid_rows])
+    md += ["", "Each method's `force_tracking_rel_rms` [%] (recorded truth):", ""]
+    rows = []
+    for name in names:
+        for gr in grid_rows:
+            v = [cells[gr + (d,)][name]["force_rel"] for d in delays]
+            rows.append([name, row_label(*gr)] + [_fmt(None if x is None else 100 * x)
+                                                  for x in v])
+    md += md_table(["method", "wall"] + delays, rows)
+    n = len(cells)
+    md += ["", f"Relative force tracking per method (of {n} cells): lowest, within {WITHIN}x "
+           "of the lowest, median [%]:", ""]
+    srows = []
+    for name in names:
+        ms = [c[name] for c in cells.values() if name in c]
+        vals = sorted(m["force_rel"] for m in ms if m["force_rel"] is not None)
+        best = sum(1 for c in cells.values() if c["_best_rel"] == name)
+        fw = sum(1 for m in ms if m["force_rel_ratio"] is not None
+                 and m["force_rel_ratio"] <= WITHIN)
+        srows.append([name, f"{best}/{n}", f"{fw}/{n}",
+                      _fmt(100 * vals[len(vals) // 2]) if vals else "-"])
+    md += md_table(["method", "lowest", f"within {WITHIN}x", "median [%]"], srows)
     return md
 
 

@@ -699,19 +699,14 @@ cdef class LoopCore:
                        if self.applied_seq >= 0 else NAN)
         r[C_CONF] = self.shaper.confidence if (self.adaptive or self.estimate) else NAN
 
-    cdef double _run_cycle(self, double x, double f_ext_true, bint fresh,
-                           double lateness_s) except? -1.0 nogil:
-        """The stages of cycle ``self.k`` (its inputs in the table); returns the force [N]."""
-        cdef CycleVars cv
+
+    cdef inline void _begin(self, CycleVars* cv, double f_ext_true, bint fresh,
+                            double lateness_s) noexcept nogil:
+        """What every cycle starts from: its index, time, input row, the true external force
+        [N], whether the feedback is fresh and the lateness [s]; no estimate yet."""
         cv.k = self.k
         cv.t = cv.k * self.ts
         cv.ii = cv.k & self.mask
-        # the record row k % rows, without a division while the cycles run in order
-        if cv.k == self.row_k:
-            cv.row = self.row_next
-        else:
-            cv.row = cv.k % self.rec.shape[0]
-        cv.x = x
         cv.f_ext_true = f_ext_true
         cv.fresh = fresh
         cv.lateness_s = lateness_s
@@ -721,6 +716,18 @@ cdef class LoopCore:
         cv.rtt_corr = NAN
         cv.r = NAN
         cv.reason = <double>R_OFF
+
+    cdef double _run_cycle(self, double x, double f_ext_true, bint fresh,
+                           double lateness_s) except? -1.0 nogil:
+        """The stages of cycle ``self.k`` (its inputs in the table); returns the force [N]."""
+        cdef CycleVars cv
+        self._begin(&cv, f_ext_true, fresh, lateness_s)
+        # the record row k % rows, without a division while the cycles run in order
+        if cv.k == self.row_k:
+            cv.row = self.row_next
+        else:
+            cv.row = cv.k % self.rec.shape[0]
+        cv.x = x
         self._measure(&cv)
         self._gate(&cv)
         self._shape(&cv)
@@ -757,19 +764,8 @@ cdef class LoopCore:
             raise IndexError("cycle beyond the configured duration")
         if self.k >= self.filled:
             self._refill(self.k)
-        cv.k = self.k
-        cv.t = cv.k * self.ts
-        cv.ii = cv.k & self.mask
+        self._begin(&cv, f_ext_true, fresh, lateness_s)
         cv.row = cv.k % self.rec.shape[0]
-        cv.f_ext_true = f_ext_true
-        cv.fresh = fresh
-        cv.lateness_s = lateness_s
-        cv.x_ref = self.inputs[cv.ii, I_XREF]
-        cv.v_ref = self.inputs[cv.ii, I_VREF]
-        cv.rtt_echo = NAN
-        cv.rtt_corr = NAN
-        cv.r = NAN
-        cv.reason = <double>R_OFF
         self._receive_remote(&cv, new, fb_x, fb_v, fb_fext, echo_seq, rtt_s)
         cv.x = self.fb_x if isfinite(self.fb_x) else self.x_init
         if new:

@@ -2,11 +2,11 @@
 bilateral metrics as columns, resume, errors naming the key (docs/sweeps.md)."""
 from __future__ import annotations
 
-import csv
 import json
 import textwrap
 
 import pytest
+from _sweep_files import rows, write
 
 from hil.cli.main import main
 from hil.config import ConfigError
@@ -35,17 +35,6 @@ BILATERAL_COLUMNS = ("metrics.force_tracking_rms_N", "metrics.force_tracking_rel
                      "metrics.felt_stiffness_error", "metrics.free_motion_damping_Ns_per_m",
                      "metrics.peak_contact_force_N", "metrics.max_penetration_m",
                      "metrics.contact_force_error_rel", "metrics.first_valid_s")
-
-
-def write(tmp_path, text, name="spec.yaml"):
-    p = tmp_path / name
-    p.write_text(textwrap.dedent(text))
-    return p
-
-
-def rows(out):
-    with open(out / "results.csv", newline="") as fh:
-        return list(csv.DictReader(fh))
 
 
 def test_bilateral_sweep_on_the_pool_has_the_bilateral_columns_and_resumes(tmp_path):

@@ -2,12 +2,11 @@
 streamed and resumable table, errors that never abort a sweep, plots."""
 from __future__ import annotations
 
-import csv
 import json
 import os
-import textwrap
 
 import pytest
+from _sweep_files import rows, write
 
 from hil.cli.main import main
 from hil.config import ConfigError
@@ -31,17 +30,6 @@ plots:
   - {metric: tracking_rms_shifted_m, x: delay, y: controller.kind}
   - {metric: max_abs_x_m, x: seed, y: controller.kind, kind: line, where: {delay: c0.1}}
 """
-
-
-def write(tmp_path, text, name="spec.yaml"):
-    p = tmp_path / name
-    p.write_text(textwrap.dedent(text))
-    return p
-
-
-def rows(out):
-    with open(out / "results.csv", newline="") as fh:
-        return list(csv.DictReader(fh))
 
 
 def comparable(out):

@@ -55,3 +55,18 @@ def test_sync_counter_arithmetic_wraps_at_240():
     for count in (1, 100, 240):
         for steps in (1, 17, 240):
             assert sync_counter_steps(count, next_sync_counter(count, steps)) == steps
+
+
+def test_a_repeated_sync_counter_is_one_period_not_a_whole_turn():
+    """A second SYNC producer on the bus (one hub named two ways, two sessions) repeats the
+    counter: one period each, counted; the plant never jumps 240 periods under force."""
+    drive = make_drive("sync-repeat-test")
+    with drive:
+        drive.enable()
+        drive.sample()
+        node = drive.companions[0].node
+        plant = drive.companions[0].plant
+        steps0 = plant.t
+        node._on_sync(node._sync_counter)  # the same counter again
+        assert round((plant.t - steps0) / plant.ts) == 1
+        assert node.stats["sync_repeated"] == 1

@@ -117,7 +117,7 @@ class VirtualServoNode(DriveCoreView):
 
         #: counters: syncs, steps, rpdo, tpdo, sdo, errors, emcy, rpdo_length_errors
         self.stats = dict.fromkeys(("syncs", "steps", "rpdo", "tpdo", "sdo", "emcy", "errors",
-                                    "rpdo_length_errors", "send_errors"), 0)
+                                    "rpdo_length_errors", "send_errors", "sync_repeated"), 0)
         # drive state (the plant drifts with zero motor force outside Operation Enabled)
         self._core = core = VirtualDriveCore(
             plant, sample_time_s, rated_force_N, counts_per_m,
@@ -268,12 +268,16 @@ class VirtualServoNode(DriveCoreView):
 
         A SYNC with a counter byte (CiA 301, 1..240) that skips values means the master missed
         cycles: the plant advances one period per counter step under the latched force, as a
-        real drive's own cycle would have.
+        real drive's own cycle would have. A counter equal to the last one is a repeated SYNC
+        (a second SYNC producer on the bus, or a duplicated frame), not a whole turn of 240
+        missed cycles: one period, counted in ``stats["sync_repeated"]``.
         """
         periods = 1
         if counter:
             last = self._sync_counter
-            if last:
+            if last == counter:
+                self.stats["sync_repeated"] += 1
+            elif last:
                 periods = L.sync_counter_steps(last, counter)
             self._sync_counter = counter
         core = self._core

@@ -699,7 +699,6 @@ cdef class LoopCore:
                        if self.applied_seq >= 0 else NAN)
         r[C_CONF] = self.shaper.confidence if (self.adaptive or self.estimate) else NAN
 
-
     cdef inline void _begin(self, CycleVars* cv, double f_ext_true, bint fresh,
                             double lateness_s) noexcept nogil:
         """What every cycle starts from: its index, time, input row, the true external force

@@ -1,8 +1,9 @@
 """Bilateral teleoperation and remote force control: the targets of docs/bilateral.md, as ratios
 measured in this run (direct backend, lockstep, 1 kHz).
 
-- self-correcting Smith (correlation estimate) within 1.3x of the oracle (the same compensation
-  fed the true effective round trip, ``delay_source: echo``) on position and force error, under
+- self-correcting Smith (correlation estimate) within 1.3x of the echo-fed Smith (the same
+  compensation fed the round trip measured from the echoed stamp, ``delay_source: echo``: a
+  practical method wherever packets carry stamps) on position and force error, under
   a constant, a sinusoidal and a trace delay; first valid estimate within 1 s;
 - at the scenarios' own gains (one hand-picked pair per architecture: information, not a
   comparison; docs/bilateral.md "Each method tuned alike" and bench/bilateral_fair.py compare
@@ -49,20 +50,20 @@ def main() -> int:
               False)]
     for label, name, judged in cases:
         o1, adaptive = run(name)
-        o2, oracle = run(name, "bilateral.delay_source=echo")
-        rp = ratio(adaptive["position_error_rms_m"], oracle["position_error_rms_m"])
-        rf = ratio(adaptive["force_error_rms_N"], oracle["force_error_rms_N"])
+        o2, echo = run(name, "bilateral.delay_source=echo")
+        rp = ratio(adaptive["position_error_rms_m"], echo["position_error_rms_m"])
+        rf = ratio(adaptive["force_error_rms_N"], echo["force_error_rms_N"])
         fv = adaptive["first_valid_s"]
         ok = o1 == o2 == "completed" and rp <= 1.3 and rf <= 1.3 and fv is not None and fv <= 1.0
         if judged:
             ok_all &= ok
         rows.append([label, o1, f"{rp:.3f}", f"{rf:.3f}", "-" if fv is None else f"{fv:.3f}",
                      f"{adaptive['position_error_rms_m'] * 1e3:.3f} / "
-                     f"{oracle['position_error_rms_m'] * 1e3:.3f}",
+                     f"{echo['position_error_rms_m'] * 1e3:.3f}",
                      verdict(ok) if judged else f"(info: {verdict(ok)})"])
-    print("self-correcting Smith / oracle (4-channel, stiff wall 5000 N/m)")
+    print("self-correcting Smith / echo-fed Smith (4-channel, stiff wall 5000 N/m)")
     print(table(rows, ["delay", "outcome", "pos err ratio", "force err ratio", "first valid s",
-                       "pos err mm (ours / oracle)", "target <= 1.3"]))
+                       "pos err mm (correlation / echo)", "target <= 1.3"]))
     print()
     rows = []
     metrics = {}

@@ -307,8 +307,8 @@ def test_fused_delay_source_uses_fresh_echo():
     assert res.outcome == "completed", res.stop_reason
     assert m["first_valid_s"] is not None and m["first_valid_s"] < 0.5
     assert m["delay_used_rmse_s"] < 0.005
-    _, oracle = run("bilateral5b-self-correcting-sine", "bilateral.delay_source=echo")
-    assert m["force_error_rms_N"] == pytest.approx(oracle["force_error_rms_N"], rel=0.05)
+    _, echo = run("bilateral5b-self-correcting-sine", "bilateral.delay_source=echo")
+    assert m["force_error_rms_N"] == pytest.approx(echo["force_error_rms_N"], rel=0.05)
 
 
 def test_compiled_loop_matches_the_reference_parts():

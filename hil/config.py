@@ -439,12 +439,14 @@ def _coerce(hint: Any, meta: dict, value: Any, key: str, origin: Origin | None) 
         return _coerce(args[0], meta, value, key, origin)
     if origin_t is Literal:
         choices = typing.get_args(hint)
-        if value not in choices:
-            near = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
+        # a choice matches by value and type (1 is not true; a bool choice is YAML's true/false)
+        if not any(value == c and type(value) is type(c) for c in choices):
+            names = [str(c).lower() if isinstance(c, bool) else str(c) for c in choices]
+            near = difflib.get_close_matches(str(value), names, n=1)
             hint_txt = f"; did you mean {near[0]!r}?" if near else ""
-            if isinstance(value, bool):
+            if isinstance(value, bool) and not any(isinstance(c, bool) for c in choices):
                 hint_txt += " (YAML reads yes/no/on/off unquoted as true/false)"
-            raise ConfigError(f"must be one of {', '.join(map(str, choices))}, got {value!r}{hint_txt}",
+            raise ConfigError(f"must be one of {', '.join(names)}, got {value!r}{hint_txt}",
                               key, origin)
         return value
     if dataclasses.is_dataclass(hint):

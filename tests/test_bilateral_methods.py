@@ -22,8 +22,9 @@ def run(name: str, *sets: str):
 
 def test_smith_echo_is_the_smith_fed_the_echoed_stamp():
     a, _ = run(FOUR_CHANNEL, "bilateral.compensation=smith_echo")
+    # the plain self-correcting Smith (no safe start) on the echoed stamp
     b, _ = run(FOUR_CHANNEL, "bilateral.compensation=smith_adaptive",
-               "bilateral.delay_source=echo")
+               "bilateral.delay_source=echo", "bilateral.safe_start=false")
     # every column but the correlation estimate, which the echo-fed Smith does not run
     cols = [i for name, i in COL.items() if name != "rtt_est"]
     assert np.array_equal(a.rec[:, cols], b.rec[:, cols], equal_nan=True)
@@ -69,12 +70,14 @@ def test_safe_start_is_passive_until_the_first_valid_delay():
 @pytest.mark.parametrize("guess_s", [0.05, 0.1, 0.8])
 def test_safe_start_completes_where_the_start_guess_stops_the_plain_smith(guess_s):
     """True round trip 0.2 s; the plain self-correcting Smith started at these guesses ends in
-    a safety stop (bench/start_guess_bilateral.py); with the safe start it completes."""
-    plain, _ = run(FOUR_CHANNEL, f"bilateral.smith_delay_s={guess_s}")
-    safe, _ = run(FOUR_CHANNEL, f"bilateral.smith_delay_s={guess_s}",
-                  "bilateral.safe_start=true")
+    a safety stop (bench/start_guess_bilateral.py); with the safe start (the default, auto, and
+    written out) it completes."""
+    plain, _ = run(FOUR_CHANNEL, f"bilateral.smith_delay_s={guess_s}",
+                   "bilateral.safe_start=false")
     assert plain.outcome == "safety_stop"
-    assert safe.outcome == "completed", safe.stop_reason
+    for sets in ((), ("bilateral.safe_start=true",)):
+        safe, _ = run(FOUR_CHANNEL, f"bilateral.smith_delay_s={guess_s}", *sets)
+        assert safe.outcome == "completed", safe.stop_reason
 
 
 def test_passive_methods_refused_for_remote_force_control(tmp_path):
@@ -84,3 +87,35 @@ def test_passive_methods_refused_for_remote_force_control(tmp_path):
         with pytest.raises(ConfigError, match="four_channel and position_force"):
             load_bilateral(scenario_dir() / "bilateral8-force-self-correcting.yaml",
                            [f"bilateral.compensation={comp}"])
+
+
+def test_safe_start_auto_is_on_where_its_passive_mode_is_defined():
+    """auto (the default): the safe start for smith_adaptive in four_channel and
+    position_force, not in remote force control, not for the other compensations; true and
+    false as written (smith_tdpa has it always); true refused in remote force control;
+    anything else named."""
+    from hil.bilateral import safe_start_on
+    from hil.config import ConfigError
+
+    def on(name: str, *sets: str) -> bool:
+        return safe_start_on(load_bilateral(scenario_dir() / f"{name}.yaml",
+                                            list(sets)).cfg.bilateral)
+
+    assert load_bilateral(scenario_dir() / f"{FOUR_CHANNEL}.yaml").cfg.bilateral.safe_start \
+        == "auto"
+    assert on(FOUR_CHANNEL)
+    assert on("bilateral6-position-force-smith")
+    assert not on("bilateral8-force-self-correcting")
+    assert not on(FOUR_CHANNEL, "bilateral.safe_start=false")
+    for comp in ("smith", "smith_echo", "cdob", "none"):
+        assert not on(FOUR_CHANNEL, f"bilateral.compensation={comp}")
+    assert on(FOUR_CHANNEL, "bilateral.compensation=smith", "bilateral.safe_start=true")
+    assert on(FOUR_CHANNEL, "bilateral.compensation=smith_tdpa", "bilateral.safe_start=false")
+    with pytest.raises(ConfigError, match=r"bilateral\.safe_start.*not remote force control"):
+        load_bilateral(scenario_dir() / "bilateral8-force-self-correcting.yaml",
+                       ["bilateral.safe_start=true"])
+    for bad in ("1", "yes_please"):
+        with pytest.raises(ConfigError, match=r"bilateral\.safe_start: must be one of auto, "
+                                              r"true, false"):
+            load_bilateral(scenario_dir() / f"{FOUR_CHANNEL}.yaml",
+                           [f"bilateral.safe_start={bad}"])

@@ -224,7 +224,8 @@ class BilateralControllerConfig:
                                                  "toward the master's as received")
     wave_rate_cutoff_rad_s: float = num(20.0, 0.0, lo_open=True, unit="rad/s",
                                         doc="wave: low-pass on the delay rate from the stamps")
-    safe_start: bool = False
+    # the safe start (docs/bilateral.md): true, false, or auto (see safe_start_on)
+    safe_start: Literal["auto", True, False] = "auto"
     rls_reset_delay_change: float = num(0.2, 0.0, lo_open=True,
                                         doc="safe start: the delay in use this fraction away "
                                             "from the estimate is a wrong-delay transient "
@@ -232,6 +233,19 @@ class BilateralControllerConfig:
     fallback_confidence: float = num(0.5, 0.0, 1.0,
                                      doc="safe start: below this evidence for the delay "
                                          "estimate the passive mode returns")
+
+
+def safe_start_on(c: BilateralControllerConfig) -> bool:
+    """Whether the run has the safe start (docs/bilateral.md): ``smith_tdpa`` always;
+    otherwise ``true`` or ``false`` as written, and ``auto`` (the default) on for
+    ``smith_adaptive`` in the ``four_channel`` and ``position_force`` architectures, off
+    everywhere else (remote force control ``force``: the passive mode is a TDPA port, which has
+    no meaning there; ``smith_echo``: the echo from the start; the rest: no start guess)."""
+    if c.compensation == "smith_tdpa":
+        return True
+    if c.safe_start == "auto":
+        return c.compensation == "smith_adaptive" and c.architecture != "force"
+    return c.safe_start is True
 
 
 @dataclass(frozen=True)
@@ -372,6 +386,10 @@ def load_bilateral_data(data: dict, folder: str | os.PathLike,
         raise ConfigError(f"{comp} is for the four_channel and position_force architectures, "
                           f"not remote force control", "bilateral.compensation",
                           _origin_for(data, "bilateral"))
+    if cfg.bilateral.safe_start is True and cfg.bilateral.architecture == "force":
+        raise ConfigError("the safe start's passive mode is for the four_channel and "
+                          "position_force architectures, not remote force control",
+                          "bilateral.safe_start", _origin_for(data, "bilateral.safe_start"))
     if comp in ADAPTIVE_COMPENSATIONS and cfg.bilateral.delay_source == \
             "correlation" and comp != "smith_echo" and cfg.estimator.window_s > cfg.duration_s:
         raise ConfigError("longer than the run", "estimator.window_s",
@@ -785,8 +803,10 @@ class BilateralLoop:
             np.random.default_rng([cfg.seed, FORCE_NOISE_STREAM]).normal(0.0, noise, self.n))
         self.rec = np.full((self.n, len(COLUMNS)), np.nan)
         #: per cycle, the passivity methods' energies (ENERGY_COLUMNS; one row otherwise)
+        #: the safe start, resolved (``safe_start_on``; read by the compiled loop)
+        self.safe_start = safe_start_on(c)
         passive = c.compensation in PASSIVE_COMPENSATIONS or (
-            c.safe_start and c.compensation == "smith_adaptive")
+            self.safe_start and c.compensation == "smith_adaptive")
         self.energy = np.full((self.n if passive else 1, ENERGY_WIDTH), np.nan)
         self.first_valid_s = math.nan
         self.rows = 0

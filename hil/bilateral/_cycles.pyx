@@ -190,9 +190,9 @@ cdef class _Core:
         # first valid delay, the RLS gated, reset after a wrong-delay transient, the fallback)
         self.wave = self.comp == COMP_WAVE
         self.tdpa = self.comp in (COMP_TDPA, COMP_SMITH_TDPA) or (
-            self.comp == COMP_SMITH_ADAPTIVE and c.safe_start)
+            self.comp == COMP_SMITH_ADAPTIVE and loop.safe_start)
         self.safe = self.comp == COMP_SMITH_TDPA or (
-            self.adaptive and c.safe_start)
+            self.adaptive and loop.safe_start)
         self.rls_gate = self.safe
         self.passive = self.safe  # until the first valid delay
         self.pc_on = self.comp in (COMP_TDPA, COMP_SMITH_TDPA) or self.passive

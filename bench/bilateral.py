@@ -1,8 +1,9 @@
 """Bilateral teleoperation and remote force control: the targets of docs/bilateral.md, as ratios
 measured in this run (direct backend, lockstep, 1 kHz).
 
-- self-correcting Smith (correlation estimate) within 1.3x of the echo-fed Smith (the same
-  compensation fed the round trip measured from the echoed stamp, ``delay_source: echo``: a
+- self-correcting Smith (correlation estimate, the scenarios' settings: the safe start on,
+  ``bilateral.safe_start: auto``) within 1.3x of the echo-fed Smith (``smith_echo``: the same
+  Smith fed the round trip measured from the echoed stamp from the start, no safe start: a
   practical method wherever packets carry stamps) on position and force error, under
   a constant, a sinusoidal and a trace delay; first valid estimate within 1 s;
 - at the scenarios' own gains (one hand-picked pair per architecture: information, not a
@@ -50,7 +51,7 @@ def main() -> int:
               False)]
     for label, name, judged in cases:
         o1, adaptive = run(name)
-        o2, echo = run(name, "bilateral.delay_source=echo")
+        o2, echo = run(name, "bilateral.compensation=smith_echo")
         rp = ratio(adaptive["position_error_rms_m"], echo["position_error_rms_m"])
         rf = ratio(adaptive["force_error_rms_N"], echo["force_error_rms_N"])
         fv = adaptive["first_valid_s"]

@@ -358,11 +358,18 @@ def test_slow_client_drops_only_its_own_frames(make_hub, buses, raw_socks):
         for m in batch:
             assert_same_frame(b.recv(2.0), m)   # the fast client gets every frame
         n += len(batch)
-    info = {i["peer"]: i for i in hub.client_info()}
-    slow_info = info["%s:%d" % slow.getsockname()]
-    assert slow_info["dropped"] > 0 and slow_info["queued"] <= 16 * 1024
-    assert hub.stats["frames_dropped"] == slow_info["dropped"]
-    assert sum(i["dropped"] for i in info.values()) == slow_info["dropped"]
+    peer = "%s:%d" % slow.getsockname()
+
+    def counts():
+        info = {i["peer"]: i for i in hub.client_info()}
+        return (info[peer]["dropped"], hub.stats["frames_dropped"],
+                sum(i["dropped"] for i in info.values()), info[peer]["queued"])
+
+    # the counts are read while the hub may still be forwarding the last batch: they agree
+    # once it has (every frame dropped is the slow client's)
+    assert wait_for(lambda: len(set(counts()[:3])) == 1, timeout=20), counts()
+    dropped, _, _, queued = counts()
+    assert dropped > 0 and queued <= 16 * 1024
 
 
 def test_echo_flood_from_a_client_that_never_reads_is_bounded(make_hub, buses, raw_socks):
@@ -379,9 +386,17 @@ def test_echo_flood_from_a_client_that_never_reads_is_bounded(make_hub, buses, r
         sent += len(chunk)
         wait_for(lambda: hub.stats["replies_dropped"] > 0, timeout=0.01)
     assert hub.stats["replies_dropped"] > 0, f"{sent} bytes of echoes, none dropped"
-    info = {i["peer"]: i for i in hub.client_info()}
-    mine = info["%s:%d" % flood.getsockname()]
-    assert mine["queued"] <= 4096 and mine["replies_dropped"] == hub.stats["replies_dropped"]
+    peer = "%s:%d" % flood.getsockname()
+
+    def mine():
+        return {i["peer"]: i for i in hub.client_info()}[peer]
+
+    assert mine()["queued"] <= 4096
+    # the hub still reads the echoes already sent while the counts are read: every reply
+    # dropped is this client's once it has read them all
+    assert wait_for(lambda: mine()["replies_dropped"] == hub.stats["replies_dropped"],
+                    timeout=20), (mine()["replies_dropped"], hub.stats["replies_dropped"])
+    assert mine()["queued"] <= 4096
     a.send(std(0x55, b"\x01"))
     assert_same_frame(b.recv(2.0), std(0x55, b"\x01"))
     b.send(std(0x56))

@@ -16,3 +16,17 @@ def rows(out):
     """The rows of ``out/results.csv`` as dicts."""
     with open(out / "results.csv", newline="") as fh:
         return list(csv.DictReader(fh))
+
+
+def run_on_pool(spec_path, out, workers=2):
+    """The sweep of ``spec_path`` into ``out`` on a local process pool of ``workers``; its
+    SweepResult (the pool closed whatever happens)."""
+    from hil.sweep.engines import ProcessPool
+    from hil.sweep.runner import run_sweep
+    from hil.sweep.spec import load_spec
+
+    engine = ProcessPool(workers)
+    try:
+        return run_sweep(load_spec(spec_path), out, engine, progress=False)
+    finally:
+        engine.close()

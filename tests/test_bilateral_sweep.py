@@ -6,7 +6,7 @@ import json
 import textwrap
 
 import pytest
-from _sweep_files import rows, write
+from _sweep_files import rows, run_on_pool, write
 
 from hil.cli.main import main
 from hil.config import ConfigError
@@ -40,11 +40,7 @@ BILATERAL_COLUMNS = ("metrics.force_tracking_rms_N", "metrics.force_tracking_rel
 def test_bilateral_sweep_on_the_pool_has_the_bilateral_columns_and_resumes(tmp_path):
     spec_path = write(tmp_path, SPEC)
     out = tmp_path / "out"
-    engine = ProcessPool(2)
-    try:
-        res = run_sweep(load_spec(spec_path), out, engine, progress=False)
-    finally:
-        engine.close()
+    res = run_on_pool(spec_path, out)
     assert (res.total, res.ran, res.skipped, res.errors) == (4, 4, 0, 0)
     table = rows(out)
     assert len(table) == 4

@@ -6,7 +6,7 @@ import json
 import os
 
 import pytest
-from _sweep_files import rows, write
+from _sweep_files import rows, run_on_pool, write
 
 from hil.cli.main import main
 from hil.config import ConfigError
@@ -158,11 +158,7 @@ def test_a_combination_that_does_not_resolve_fails_before_any_point_runs(tmp_pat
 def test_pool_sweep_streams_the_table_resumes_and_plots(tmp_path):
     spec_path = write(tmp_path, TINY)
     out = tmp_path / "out"
-    engine = ProcessPool(2)
-    try:
-        res = run_sweep(load_spec(spec_path), out, engine, progress=False)
-    finally:
-        engine.close()
+    res = run_on_pool(spec_path, out)
     assert (res.total, res.ran, res.skipped, res.errors) == (8, 8, 0, 0)
     table = rows(out)
     assert len(table) == 8 and len({r["point_id"] for r in table}) == 8

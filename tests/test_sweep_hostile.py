@@ -287,7 +287,10 @@ def _descendants(pid: int) -> set[int]:
 def test_sigkill_of_the_sweep_ends_its_workers_forkserver_and_tracker(tmp_path):
     """After SIGKILL of hil sweep its forkserver, resource tracker and workers end (they lived
     on: each worker holds the forkserver's and the tracker's pipes open)."""
-    many = TINY.replace("seed: [0, 1]", "seed: [" + ", ".join(map(str, range(40))) + "]")
+    # long enough that no host finishes it before the kill (80 points of 0.2 s took 1 s on a
+    # fast one, between two polls); it is killed after its first point, so its length costs nothing
+    many = TINY.replace("duration_s: 0.2", "duration_s: 2.0").replace(
+        "seed: [0, 1]", "seed: [" + ", ".join(map(str, range(500))) + "]")
     proc = subprocess.Popen([*HIL, "sweep", str(spec_file(tmp_path, many)), "--out",
                              str(tmp_path / "out"), "--workers", "2", "--quiet", "--no-plots"],
                             cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -297,7 +300,7 @@ def test_sigkill_of_the_sweep_ends_its_workers_forkserver_and_tracker(tmp_path):
         journal = tmp_path / "out" / "results.csv"
         while time.monotonic() < deadline and proc.poll() is None and not (
                 journal.exists() and journal.read_bytes().count(b"\n") >= 2):
-            time.sleep(0.2)
+            time.sleep(0.05)
         assert proc.poll() is None, "the sweep ended before it could be killed"
         # tracker, forkserver, workers: on a busy host the family may still be forming
         family = _descendants(proc.pid)

@@ -36,12 +36,13 @@ from _common import ROOT, table, verdict
 HIL = str(Path(sys.executable).with_name("hil"))
 
 
-def robot(out: Path, scenario: str, *extra: str) -> tuple[subprocess.Popen, str]:
-    p = subprocess.Popen([HIL, "robot", scenario, "--listen", "udp://127.0.0.1:0", "--out",
+def robot(out: Path, scenario: str, *extra: str,
+          listen: str = "udp://127.0.0.1:0") -> tuple[subprocess.Popen, str]:
+    p = subprocess.Popen([HIL, "robot", scenario, "--listen", listen, "--out",
                           str(out), "--wait", "60", *extra], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, cwd=ROOT)
     assert p.stdout is not None
-    m = re.search(r"listening on (udp://\S+)", p.stdout.readline())
+    m = re.search(r"listening on ((?:udp|zenoh\+tcp)://\S+)", p.stdout.readline())
     if m is None:
         p.kill()
         raise SystemExit(f"robot node did not start: {p.communicate()}")
@@ -49,8 +50,9 @@ def robot(out: Path, scenario: str, *extra: str) -> tuple[subprocess.Popen, str]
 
 
 def master(addr: str, out: Path, scenario: str, *sets: str) -> list[str]:
+    transport = addr.split("+")[0].split(":")[0]  # udp://..., zenoh+tcp://...
     cmd = [HIL, "run", scenario, "--realtime", "--out", str(out), "--force", "--no-plots",
-           "--quiet", "--set", "link.transport=udp", "--set", f"link.robot={addr}",
+           "--quiet", "--set", f"link.transport={transport}", "--set", f"link.robot={addr}",
            "--set", "realtime.arming_timeout_s=20"]
     for s in sets:
         cmd += ["--set", s]
@@ -58,9 +60,9 @@ def master(addr: str, out: Path, scenario: str, *sets: str) -> list[str]:
 
 
 def split(tmp: Path, name: str, scenario: str, sets: list[str],
-          robot_sets: list[str]) -> tuple[dict, dict]:
+          robot_sets: list[str], listen: str = "udp://127.0.0.1:0") -> tuple[dict, dict]:
     r_args = [a for s in robot_sets for a in ("--set", s)]
-    rp, addr = robot(tmp / f"{name}-robot", scenario, *r_args)
+    rp, addr = robot(tmp / f"{name}-robot", scenario, *r_args, listen=listen)
     m = subprocess.run(master(addr, tmp / f"{name}-master", scenario, *sets),
                        capture_output=True, text=True, cwd=ROOT)
     rp.communicate(timeout=120)

@@ -520,7 +520,9 @@ def _summary(loaded: bl.LoadedBilateral, loop: Any, rec: np.ndarray, outcome: st
         except Exception as exc:  # noqa: BLE001 (a counter read must not lose the recording)
             stats[role] = {"error": str(exc)}
     return {"name": loaded.name, "kind": "bilateral", "outcome": outcome, "stop_reason": reason,
-            "failed_drive": failed, "metrics": m, "timing": timing, "arming": arming,
+            "failed_drive": failed,
+            # bilateral.safe_start resolved (auto: on or off by hil.bilateral.safe_start_on)
+            "safe_start": bl.safe_start_on(loaded.cfg.bilateral), "metrics": m, "timing": timing, "arming": arming,
             "realtime_warnings": rt_warnings,
             "drives": {r: w.drive.kind for r, w in watched.items()}, "drive_stats": stats,
             "config": asdict(loaded.cfg), "master": loaded.master.to_dict(),

@@ -173,16 +173,18 @@ class LinkConfig:
     loss_probability: float = num(0.0, 0.0, 1.0, hi_open=True)
     max_delay_s: float = num(1.0, 0.0, MAX_SPAN_S, lo_open=True, unit="s",
                              doc="one-way buffer capacity")
-    #: emulated: the two delay lines inside the cycle (lockstep); udp: a robot node
+    #: emulated: the two delay lines inside the cycle (lockstep); udp, zenoh: a robot node
     #: (``hil robot``) at ``robot``, the delays above emulated on top at each receiver
-    transport: Literal["emulated", "udp"] = "emulated"
-    robot: str = field(default="", metadata={"doc": "udp: the robot node, udp://HOST:PORT"})
+    transport: Literal["emulated", "udp", "zenoh"] = "emulated"
+    robot: str = field(default="", metadata={"doc": "udp/zenoh: the robot node, udp://HOST:PORT "
+                                                    "or zenoh+tcp://HOST:PORT[/PREFIX]"})
     bind: str = field(default="udp://127.0.0.1:0",
-                      metadata={"doc": "udp: this node's address (port 0: any)"})
-    key_file: str = field(default="", metadata={"doc": "udp: pre-shared key (needed off "
+                      metadata={"doc": "udp: this node's address (port 0: any); "
+                                           "a zenoh master listens nowhere"})
+    key_file: str = field(default="", metadata={"doc": "udp/zenoh: pre-shared key (needed off "
                                                        "loopback)"})
     handshake_timeout_s: float = num(5.0, 0.0, 600.0, lo_open=True, unit="s",
-                                     doc="udp: wait for the robot node's answer")
+                                     doc="udp/zenoh: wait for the robot node's answer")
 
 
 @dataclass(frozen=True)
@@ -801,23 +803,30 @@ def _check_transport(cfg: RunConfig, fail) -> None:
     link = cfg.link
     if link.transport == "emulated":
         return
+    from hil.link.endpoints import check_link_address
     from hil.link.protocol import KeyError_, read_key_file
-    from hil.link.udp import AddressError, check_address
+    from hil.link.udp import AddressError
 
+    form = "udp://HOST:PORT" if link.transport == "udp" else "zenoh+tcp://HOST:PORT[/PREFIX]"
     if not link.robot:
-        fail("link.robot", "link.transport udp needs the robot node's address, "
-                           "udp://HOST:PORT (hil robot ROBOT.yaml --listen udp://HOST:PORT)")
+        fail("link.robot", f"link.transport {link.transport} needs the robot node's address, "
+                           f"{form} (hil robot ROBOT.yaml --listen {form})")
     if cfg.clock != "realtime":
-        fail("clock", "link.transport udp runs on the wall clock: set clock: realtime "
-                      "(or hil run --realtime)")
+        fail("clock", f"link.transport {link.transport} runs on the wall clock: set clock: "
+                      f"realtime (or hil run --realtime)")
+    if link.transport == "zenoh":
+        import importlib.util
+
+        if importlib.util.find_spec("zenoh") is None:
+            fail("link.transport", "zenoh needs eclipse-zenoh: pip install 'smith-hil[zenoh]'")
     psk = b""
     try:
         psk = read_key_file(link.key_file) if link.key_file else b""
     except KeyError_ as exc:
         fail("link.key_file", str(exc))
-    for key in ("robot", "bind"):
+    for key in ("robot", "bind") if link.transport == "udp" else ("robot",):
         try:
-            check_address(getattr(link, key), psk, f"link.{key}")
+            check_link_address(getattr(link, key), psk, f"link.{key}", link.transport)
         except AddressError as exc:
             fail(f"link.{key}", str(exc))
 

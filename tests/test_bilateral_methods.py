@@ -29,6 +29,7 @@ def test_smith_echo_is_the_smith_fed_the_echoed_stamp():
     cols = [i for name, i in COL.items() if name != "rtt_est"]
     assert np.array_equal(a.rec[:, cols], b.rec[:, cols], equal_nan=True)
     assert np.all(np.isnan(a.rec[:, COL["rtt_est"]]))
+    assert a.summary["safe_start"] is False and b.summary["safe_start"] is False
 
 
 def test_cdob_tv_kernel_removes_offset_and_ramp():
@@ -56,6 +57,7 @@ def test_cdob_tv_four_channel_completes():
 
 def test_safe_start_is_passive_until_the_first_valid_delay():
     res, m = run(FOUR_CHANNEL, "bilateral.safe_start=true")
+    assert res.summary["safe_start"] is True  # run.json says which start the run had
     rec = res.rec
     first = int(round(m["first_valid_s"] / 0.001))
     assert first > 100

@@ -42,7 +42,7 @@ def start_robot(out: Path, *extra: str, listen: str = "udp://127.0.0.1:0",
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()
-    m = re.search(r"listening on (udp://\S+)", line)
+    m = re.search(r"listening on ((?:udp|zenoh\+tcp|zenoh\+udp)://\S+)", line)
     if m is None:
         proc.kill()
         _, err = proc.communicate(timeout=TIMEOUT)

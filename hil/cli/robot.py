@@ -1,4 +1,5 @@
-"""``hil robot ROBOT.yaml --listen udp://HOST:PORT``: the robot node of a split loop."""
+"""``hil robot ROBOT.yaml --listen udp://HOST:PORT``: the robot node of a split loop (or
+``--listen zenoh+tcp://HOST:PORT[/PREFIX]`` for the zenoh transport)."""
 from __future__ import annotations
 
 from hil.cli.common import BadInput, add_config_args, eprint, load
@@ -6,10 +7,11 @@ from hil.cli.common import BadInput, add_config_args, eprint, load
 
 def register(sub) -> None:
     p = sub.add_parser("robot", help="run the robot node (drive, DOB/RFOB, safety) for a "
-                                     "master across a UDP link")
+                                     "master across a UDP or zenoh link")
     add_config_args(p, "ROBOT.yaml")
-    p.add_argument("--listen", metavar="udp://HOST:PORT", default="udp://127.0.0.1:47000",
-                   help="address to serve (default udp://127.0.0.1:47000; port 0: any); "
+    p.add_argument("--listen", metavar="ADDRESS", default="udp://127.0.0.1:47000",
+                   help="address to serve: udp://HOST:PORT or zenoh+tcp://HOST:PORT[/PREFIX] "
+                        "(default udp://127.0.0.1:47000; port 0: any); "
                         "off loopback only with --key-file")
     p.add_argument("--key-file", metavar="FILE", help="pre-shared key (16 bytes or more)")
     p.add_argument("--drive", metavar="DRIVE.yaml",

@@ -80,6 +80,11 @@ class Transport:
         raise NotImplementedError
 
     # -- public -----------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        """The address this end serves or talks through, as a link address."""
+        raise NotImplementedError
+
     def set_session(self, session: int, key: bytes, peer: Any) -> None:
         """Attach: data datagrams of ``session`` from ``peer``, signed with ``key``."""
         self.session, self.key, self.peer = session, key, peer

@@ -115,6 +115,12 @@ class UdpTransport(Transport):
         """The bound (host, port)."""
         return self.sock.getsockname()[:2]
 
+    @property
+    def url(self) -> str:
+        """The bound address, ``udp://HOST:PORT``."""
+        host, port = self.address
+        return f"udp://[{host}]:{port}" if ":" in host else f"udp://{host}:{port}"
+
     def _send_bytes(self, data: bytes, to: Any = None) -> None:
         self.sock.sendto(data, to if to is not None else (self.peer or self.default_to))  # type: ignore[arg-type]
 

@@ -1,4 +1,4 @@
-"""The master node (``hil run`` with ``link.transport: udp``): the controller, the estimator and
+"""The master node (``hil run`` with ``link.transport: udp`` or ``zenoh``): the controller, the estimator and
 the Smith/CDOB compensation, across a real link from the robot node (:mod:`hil.node.robot`).
 
 Lifecycle: configure (the kernels and recorder of :class:`hil.session.Session`, the link)
@@ -32,8 +32,9 @@ from hil._cycle import STOP_POSITION, STOP_REASONS
 from hil.clock import RealtimeClock
 from hil.config import RunConfig
 from hil.link import protocol as P
+from hil.link.endpoints import check_link_address, master_transport
 from hil.link.impair import STAMPS, Impairment
-from hil.link.udp import UdpTransport, check_address
+from hil.link.transport import Transport
 from hil.session import (
     HOST_STALL_FRACTION,
     LATENESS_CAPACITY,
@@ -80,9 +81,10 @@ class MasterSession(Session):
         self.clock = None
         link = cfg.link
         self.psk = P.read_key_file(link.key_file) if link.key_file else b""
-        self.robot_address = check_address(link.robot, self.psk, "link.robot")
-        self.bind = check_address(link.bind, self.psk, "link.bind")
-        self.transport: UdpTransport | None = None
+        check_link_address(link.robot, self.psk, "link.robot", link.transport)
+        if link.transport == "udp":
+            check_link_address(link.bind, self.psk, "link.bind", "udp")
+        self.transport: Transport | None = None
         self._send_seq = np.full(SEND_RING, -1, dtype=np.int64)
         self._send_time = np.full(SEND_RING, np.nan)
         self._rtt = np.full(min(RTT_CAPACITY, max(cfg.cycles, 1)), np.nan)
@@ -137,7 +139,7 @@ class MasterSession(Session):
         self.recorder.open(self._header())
         try:
             self._phase = "open"
-            self.transport = UdpTransport(self.bind, self.psk, peer=self.robot_address)
+            self.transport = master_transport(cfg.link.robot, cfg.link.bind, self.psk)
             self._handshake()
             from hil.rtsched import apply_realtime_settings
 

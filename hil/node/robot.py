@@ -38,8 +38,8 @@ from estimator_cy._control import RobotSide
 from hil.clock import RealtimeClock
 from hil.config import MAX_SPAN_S, RunConfig
 from hil.link import protocol as P
+from hil.link.endpoints import robot_transport
 from hil.link.impair import STAMPS, Impairment
-from hil.link.udp import UdpTransport, check_address
 from hil.node.common import SAMPLE_TIME_TOLERANCE, NodeInterrupted, terms_text
 from hil.session import RAMP_CYCLES, arming_hold_force, open_drive, prepare_realtime, ramp_down
 
@@ -80,7 +80,8 @@ class _Attached:
 
 class RobotNode:
     """One robot node: ``cfg`` (its sample_time_s, drive, plant, robot, safety, realtime and
-    seed sections are used), listening on ``listen`` (udp://HOST:PORT), ``psk`` the
+    seed sections are used), listening on ``listen`` (``udp://HOST:PORT`` or
+    ``zenoh+tcp://HOST:PORT[/PREFIX]``: :mod:`hil.link.endpoints`), ``psk`` the
     pre-shared key (b"": loopback only). ``watchdog_cycles``: cycles without a fresh command
     before the drive is disabled (default ``safety.watchdog_cycles``). ``wait_s``: how long to
     wait for a master (None: until a signal)."""
@@ -91,14 +92,13 @@ class RobotNode:
                  handle_signals: bool = False) -> None:
         self.cfg = cfg
         self.ts = cfg.sample_time_s
-        host, port = check_address(listen, psk, "--listen")
         self.psk = psk
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.watchdog = int(watchdog_cycles or cfg.safety.watchdog_cycles)
         self.ramp = max(1, min(RAMP_CYCLES, self.watchdog // 2))
         self.wait_s = wait_s
         self.handle_signals = handle_signals
-        self.transport = UdpTransport((host, port), psk)
+        self.transport = robot_transport(listen, psk)
         self.drive = drive if drive is not None else open_drive(cfg)
         r = cfg.robot
         self.robot = RobotSide(self.ts, r.mass_kg, r.velocity_cutoff_rad_s, r.dob_cutoff_rad_s,
@@ -115,8 +115,7 @@ class RobotNode:
 
     @property
     def address(self) -> str:
-        host, port = self.transport.address
-        return f"udp://{host}:{port}"
+        return self.transport.url
 
     # -- signals -----------------------------------------------------------------------
     def _on_signal(self, signum, _frame) -> None:
@@ -210,7 +209,7 @@ class RobotNode:
             return
         why = ""
         if a is not None and a.active:
-            why = (f"refused: a master ({a.peer[0]}:{a.peer[1]}) is attached to this robot "
+            why = (f"refused: a master ({_peer_text(a.peer)}) is attached to this robot "
                    f"node; one master at a time")
         elif arch not in tuple(P.Architecture):
             why = f"refused: architecture {arch} unknown (this node: {terms_text(self.ts)})"
@@ -383,7 +382,7 @@ class RobotNode:
             "address": self.address, "sample_time_s": self.ts, "drive": self.drive.kind,
             "watchdog_cycles": self.watchdog, "ramp_cycles": self.ramp,
             "session": f"{a.session:016x}" if a else None,
-            "master": f"{a.peer[0]}:{a.peer[1]}" if a else None,
+            "master": _peer_text(a.peer) if a else None,
             "refused_masters": self.refused, "link": self.transport.stats(),
             "started_unix": started, "disabled_unix": disabled_at,
             "timing": clock.summary() if clock is not None else {}, **self.figures}
@@ -432,6 +431,11 @@ def _impairment_terms(hello: tuple) -> str:
         return (f"refused: forward impairment out of range (jitter {jitter:g} s, loss "
                 f"{loss:g}, max delay {max_delay:g} s)")
     return ""
+
+
+def _peer_text(peer) -> str:
+    """A master's address for a message: HOST:PORT (udp) or its reply key (zenoh)."""
+    return f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
 
 
 class _MasterBye(Exception):

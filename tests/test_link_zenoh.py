@@ -1,0 +1,194 @@
+"""The zenoh transport (``link.transport: zenoh``): the addresses, the datagrams' checks over
+zenoh (the same as over UDP: the transport only moves bytes), a second master answered on its
+own key, and the split loop as two processes over zenoh on loopback.
+
+No timing asserts: deadlines only bound the waits on a busy machine."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.link import protocol as P
+from hil.link.endpoints import check_link_address, master_transport, robot_transport
+from hil.link.udp import AddressError
+
+zenoh = pytest.importorskip("zenoh")
+
+from test_link_nodes import TIMEOUT, finish, master_cmd, start_robot  # noqa: E402
+
+from hil.link.zenoh_link import parse_zenoh_address  # noqa: E402 (after the skip)
+
+KEY = b"test-link-key-0123456789abcdef"
+
+
+def test_addresses_parse_and_refuse_in_one_line():
+    a = parse_zenoh_address("zenoh+tcp://127.0.0.1:7447/lab/axis-1")
+    assert (a.proto, a.host, a.port, a.prefix) == ("tcp", "127.0.0.1", 7447, "lab/axis-1")
+    assert a.endpoint == "tcp/127.0.0.1:7447"
+    assert parse_zenoh_address("zenoh+udp://[::1]:9").endpoint == "udp/[::1]:9"
+    assert parse_zenoh_address("zenoh+tcp://127.0.0.1:1").prefix == "smith-hil"
+    for bad, word in (("zenoh+tcp://127.0.0.1", "no port"),
+                      ("zenoh+tcp://127.0.0.1:x", "port"),
+                      ("zenoh+tcp://127.0.0.1:1/a/**", "key prefix"),
+                      ("zenoh+tcp://127.0.0.1:1/a?b=1", "key prefix"),
+                      ("zenoh+quic://127.0.0.1:1", "expected")):
+        with pytest.raises(AddressError, match=word):
+            check_link_address(bad, b"", "link.robot")
+    with pytest.raises(AddressError, match="no pre-shared key"):
+        check_link_address("zenoh+tcp://192.0.2.1:7447", b"", "link.robot")
+    assert check_link_address("zenoh+tcp://192.0.2.1:7447", KEY, "link.robot") == "zenoh"
+    with pytest.raises(AddressError, match=r"a udp address, but link\.transport is zenoh"):
+        check_link_address("udp://127.0.0.1:1", b"", "link.robot", "zenoh")
+
+
+def test_a_config_with_an_address_of_the_other_transport_names_the_key():
+    from hil.config import ConfigError, load_config
+    from virtual_servo.testing import ROOT
+
+    with pytest.raises(ConfigError) as e:
+        load_config(ROOT / "configs/scenarios/thesis2-smith-right-delay.yaml",
+                    ["clock=realtime", "link.transport=zenoh",
+                     "link.robot=udp://127.0.0.1:47000"])
+    assert "link.robot" in str(e.value) and "link.transport is zenoh" in str(e.value)
+
+
+def _take(t, until, timeout_s=20.0):
+    """take_newest() until ``until(arrival)`` (control datagrams count too) or the deadline."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        t.wait(0.05)
+        got = t.take_newest()
+        while t.control:
+            c = t.control.popleft()
+            if until(c):
+                return c
+        if got is not None and until(got):
+            return got
+    raise AssertionError(f"nothing arrived within {timeout_s} s: {t.stats()}")
+
+
+@pytest.fixture
+def pair():
+    """A robot transport and two masters' transports on loopback, with a session between
+    the robot and the first master."""
+    robot = robot_transport("zenoh+tcp://127.0.0.1:0/t", KEY)
+    masters = [master_transport(robot.url, "udp://127.0.0.1:0", KEY) for _ in range(2)]
+    try:
+        yield robot, masters
+    finally:
+        for t in (robot, *masters):
+            t.close()
+
+
+def _hello_welcome(robot, master):
+    hello = (P.Architecture.POSITION, 0.001, P.new_nonce(), 0.0, 0.0, 0, 1.0, 100, 10)
+    end = time.monotonic() + 20
+    arr = None
+    while arr is None and time.monotonic() < end:  # HELLOs before the peers connect are lost
+        master.send(P.Kind.HELLO, hello)
+        master.wait(0.1)
+        robot.wait(0.1)
+        robot.take_newest()
+        arr = robot.control.popleft() if robot.control else None
+    assert arr is not None and arr.datagram.kind == P.Kind.HELLO, robot.stats()
+    return arr
+
+
+def test_a_session_over_zenoh_checks_every_datagram_as_udp_does(pair):
+    robot, (master, _) = pair
+    hello = _hello_welcome(robot, master)
+    assert hello.source == master.reply_key  # the master is answered on its own key
+    session, key = 7, b"k" * 32
+    robot.set_session(session, key, hello.source)
+    robot.send(P.Kind.WELCOME, (P.new_nonce(), 100), to=hello.source)
+    welcome = _take(master, lambda a: a.datagram.kind == P.Kind.WELCOME)
+    master.set_session(welcome.datagram.session, key, welcome.source)
+    assert welcome.datagram.session == session
+    master.send(P.Kind.COMMAND, (1.5, 0.0, 0))
+    cmd = _take(robot, lambda a: a.datagram.kind == P.Kind.COMMAND)
+    assert cmd.datagram.payload == (1.5, 0.0, 0) and cmd.arrival_s > 0
+    # forged, replayed, oversized and unanswerable samples, put on the robot's key by hand
+    pub = master.z.declare_publisher(robot.robot_key)
+    good = P.pack(key, P.Kind.COMMAND, session, 100, 0.0, payload=(2.0, 0.0, 0))
+    bad_tag = good[:-1] + bytes([good[-1] ^ 1])
+    att = master.reply_key.encode()
+    for data, a in ((bad_tag, att), (good, att), (good, att), (b"x" * 4096, att),
+                    (good, b"nowhere")):
+        pub.put(data, attachment=a)
+    pub.undeclare()
+    end = time.monotonic() + 20
+    c = robot.counts
+    while time.monotonic() < end and not (c["forged"] and c["replayed"] and c["oversized"]
+                                          and c["foreign"]):
+        robot.wait(0.05)
+        robot.take_newest()
+    assert (c["forged"], c["replayed"], c["oversized"], c["foreign"]) == (1, 1, 1, 1), c
+    assert c["delivered"] == 2  # the first command and the genuine one of the flood
+
+
+def test_a_second_master_is_answered_on_its_own_key_only(pair):
+    robot, (first, second) = pair
+    h1 = _hello_welcome(robot, first)
+    robot.set_session(3, b"s" * 32, h1.source)
+    h2 = _hello_welcome(robot, second)
+    assert h2.source == second.reply_key != h1.source
+    robot.send(P.Kind.REFUSE, "refused: a master is attached", to=h2.source)
+    refuse = _take(second, lambda a: a.datagram.kind == P.Kind.REFUSE)
+    assert "attached" in str(refuse.datagram.payload)
+    time.sleep(0.3)
+    first.take_newest()
+    assert not any(a.datagram.kind == P.Kind.REFUSE for a in first.control)
+    assert first.counts["received"] == 0  # nothing reached the attached master
+
+
+def test_split_run_over_zenoh_completes_and_records_the_link(tmp_path):
+    robot, addr = start_robot(tmp_path / "robot", listen="zenoh+tcp://127.0.0.1:0/test")
+    assert addr.startswith("zenoh+tcp://127.0.0.1:") and addr.endswith("/test")
+    cmd = master_cmd(addr, tmp_path / "master", 1.5)
+    cmd[cmd.index("link.transport=udp")] = "link.transport=zenoh"
+    m = subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT)
+    rc, out, err = finish(robot)
+    assert m.returncode == 0, m.stdout + m.stderr
+    assert rc == 0, out + err
+    run = json.loads((tmp_path / "master" / "run.json").read_text())
+    assert run["outcome"] == "completed" and run["arming"]["passed"]
+    tr = run["link"]["transport"]
+    assert tr["transport"] == "zenoh" and tr["delivered"] > 0 and tr["forged"] == 0
+    assert run["link"]["link_rtt_median_s"] > 0.0
+    rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
+    assert rj["outcome"] == "completed" and rj["link"]["transport"] == "zenoh"
+    assert rj["master"].startswith("test/to-master/")
+
+
+def test_a_robot_node_on_an_endpoint_in_use_is_refused_in_one_line(tmp_path):
+    held = robot_transport("zenoh+tcp://127.0.0.1:0/t", b"")
+    try:
+        p = subprocess.run([str(Path(sys.executable).with_name("hil")), "robot",
+                            "thesis2-smith-right-delay", "--listen", held.url, "--wait", "1"],
+                           capture_output=True, text=True, timeout=TIMEOUT)
+    finally:
+        held.close()
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert "Address already in use" in p.stderr and held.url in p.stderr
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_without_eclipse_zenoh_the_config_says_what_to_install(monkeypatch):
+    import importlib.util
+
+    from hil.config import ConfigError, load_config
+    from virtual_servo.testing import ROOT
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "zenoh" else real(name, *a))
+    with pytest.raises(ConfigError) as e:
+        load_config(ROOT / "configs/scenarios/thesis2-smith-right-delay.yaml",
+                    ["clock=realtime", "link.transport=zenoh",
+                     "link.robot=zenoh+tcp://127.0.0.1:7447"])
+    assert "link.transport" in str(e.value) and "smith-hil[zenoh]" in str(e.value)

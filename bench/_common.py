@@ -25,3 +25,9 @@ def table(rows: list[list], header: list[str]) -> str:
         return "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
 
     return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in cols[1:]])
+
+
+def load_line(when: str) -> str:
+    """``load average WHEN: 1 5 15 (N cores)``: what else the machine ran beside a benchmark."""
+    a, b, c = os.getloadavg()
+    return f"load average {when}: {a:.2f} {b:.2f} {c:.2f} ({os.cpu_count()} cores)"

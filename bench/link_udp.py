@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import ROOT, table, verdict
+from _common import ROOT, load_line, table, verdict
 
 HIL = str(Path(sys.executable).with_name("hil"))
 
@@ -122,9 +122,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rt_m = [f"realtime.priority={args.priority}", "realtime.cpu=1"] if args.priority else []
     rt_r = [f"realtime.priority={args.priority}", "realtime.cpu=0"] if args.priority else []
-    load = os.getloadavg()
-    print(f"load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
-          f"({os.cpu_count()} cores)")
+    print(load_line("before"))
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         # 1. the link itself
@@ -174,8 +172,7 @@ def main(argv=None) -> int:
                      f"<= {bound * 1e3:.0f} ms (watchdog + 1 period)", verdict(dt <= bound)])
         rows.append(["  its stop reason", k["stop_reason"], "", ""])
     print(table(rows, ["measure", "measured", "target", ""]))
-    load = os.getloadavg()
-    print(f"load average after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print(load_line("after"))
     return 0
 
 

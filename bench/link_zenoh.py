@@ -21,7 +21,7 @@ from statistics import median
 
 from link_udp import fresh_share, split
 
-from _common import table
+from _common import load_line, table
 
 LISTEN = {"udp": "udp://127.0.0.1:0", "zenoh": "zenoh+tcp://127.0.0.1:0/bench"}
 
@@ -50,9 +50,7 @@ def main(argv=None) -> int:
                     help="SCHED_FIFO priority of both nodes (default 80 as root, else 0); the "
                          "robot node pinned to CPU 0, the master to CPU 1 (as link_udp.py)")
     args = ap.parse_args(argv)
-    load = os.getloadavg()
-    print(f"load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
-          f"({os.cpu_count()} cores)")
+    print(load_line("before"))
     runs: dict[str, list[dict]] = {"udp": [], "zenoh": []}
     with tempfile.TemporaryDirectory() as td:
         for i in range(args.repeats):
@@ -81,8 +79,7 @@ def main(argv=None) -> int:
     ]
     print(f"medians of {args.repeats} runs of {args.seconds:g} s each, alternating:")
     print(table(rows, ["measure", "udp", "zenoh", "zenoh / udp"]))
-    load = os.getloadavg()
-    print(f"load average after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print(load_line("after"))
     return 0
 
 

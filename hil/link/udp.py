@@ -12,7 +12,7 @@ import struct
 import sys
 import time
 from typing import Any
-from urllib.parse import urlsplit
+from urllib.parse import SplitResult, urlsplit
 
 from hil.link import protocol as P
 from hil.link.transport import Transport
@@ -38,12 +38,18 @@ def parse_address(text: str) -> tuple[str, int]:
     u = urlsplit(text)
     if u.scheme != "udp" or not u.hostname or u.path not in ("", "/"):
         raise AddressError(f"link address {text!r}: expected udp://HOST:PORT")
+    return host_port(u, text, "udp://HOST:PORT")
+
+
+def host_port(u: SplitResult, text: str, form: str) -> tuple[str, int]:
+    """The (host, port) of an address already split (``text`` as written, ``form`` the form
+    to name when the port is missing); one-line errors."""
     try:
         port = u.port
     except ValueError:
         raise AddressError(f"link address {text!r}: the port is not a number 0-65535") from None
-    if port is None:
-        raise AddressError(f"link address {text!r}: no port (udp://HOST:PORT)")
+    if port is None or not u.hostname:
+        raise AddressError(f"link address {text!r}: no port ({form})")
     return u.hostname, port
 
 

@@ -30,7 +30,7 @@ from urllib.parse import urlsplit
 
 from hil.link import protocol as P
 from hil.link.transport import Transport
-from hil.link.udp import AddressError, is_loopback
+from hil.link.udp import AddressError, host_port, is_loopback
 
 SCHEMES = {"zenoh+tcp": "tcp", "zenoh+udp": "udp"}
 DEFAULT_PREFIX = "smith-hil"
@@ -74,17 +74,12 @@ def parse_zenoh_address(text: str) -> ZenohAddress:
     if u.scheme not in SCHEMES or not u.hostname:
         raise AddressError(f"link address {text!r}: expected zenoh+tcp://HOST:PORT[/PREFIX] "
                            f"(or zenoh+udp://)")
-    try:
-        port = u.port
-    except ValueError:
-        raise AddressError(f"link address {text!r}: the port is not a number 0-65535") from None
-    if port is None:
-        raise AddressError(f"link address {text!r}: no port (zenoh+tcp://HOST:PORT)")
+    host, port = host_port(u, text, "zenoh+tcp://HOST:PORT")
     prefix = u.path.strip("/") or DEFAULT_PREFIX
     if u.query or u.fragment or not all(_KEY_CHUNK.fullmatch(c) for c in prefix.split("/")):
         raise AddressError(f"link address {text!r}: the key prefix {prefix!r} must be "
                            f"chunks of letters, digits, '_', '-' and '.' joined by '/'")
-    return ZenohAddress(SCHEMES[u.scheme], u.hostname, port, prefix)
+    return ZenohAddress(SCHEMES[u.scheme], host, port, prefix)
 
 
 def check_zenoh_address(text: str, psk: bytes, role: str) -> ZenohAddress:

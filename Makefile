@@ -9,7 +9,7 @@ DEMO_OUT ?= runs/demo
 DEMO_SCENARIO ?= thesis7-self-correcting-sine
 DEMO_DRIVE ?= configs/drives/virtual-servo-inprocess.yaml
 
-.PHONY: install build build-strict demo test test-fast lint typecheck bench clean matrix bilateral-fair
+.PHONY: install build build-strict demo test test-fast lint typecheck bench clean matrix gains-map bilateral-fair
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -88,6 +88,13 @@ matrix: build
 # Bilateral and remote force control, every method tuned alike (README "Bilateral: each method
 # tuned alike", docs/bilateral.md): the maps and heatmaps into docs/results/bilateral-fair/,
 # the sweeps' tables into runs/bilateral-fair.
+# The results matrix at nine PD gain pairs (configs/sweeps/compensation-vs-gains.yaml): its
+# summary and the maps of tools/gains_map.py in docs/results/compensation-vs-gains.md.
+GAINS_OUT ?= runs/sweeps/compensation-vs-gains
+gains-map: build
+	$(BIN)/hil sweep configs/sweeps/compensation-vs-gains.yaml --out $(GAINS_OUT) --fresh
+	$(BIN)/python tools/gains_map.py $(GAINS_OUT)/summary.md > docs/results/compensation-vs-gains.md
+
 bilateral-fair: build
 	$(BIN)/python bench/bilateral_fair.py --out docs/results/bilateral-fair --tables runs/bilateral-fair
 

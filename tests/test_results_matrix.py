@@ -111,3 +111,17 @@ def test_rerun_cells_give_the_committed_matrix():
     drifted = summary.replace(row, row.replace(f"| {text} |", f"| {moved} |", 1), 1)
     problems = rm.compare(drifted, spec, chosen, data)
     assert len(problems) == 1 and cell["delay"] in problems[0], problems
+
+
+def test_the_gains_maps_are_the_ones_made_from_their_summary():
+    """docs/results/compensation-vs-gains.md: the sweep's summary, then the maps
+    tools/gains_map.py makes from it (best per cell, each method's ratio to the best); a map
+    edited by hand, or a summary regenerated without its maps, fails."""
+    spec = importlib.util.spec_from_file_location("gains_map", ROOT / "tools" / "gains_map.py")
+    assert spec and spec.loader
+    gm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gm)
+    text = (ROOT / "docs" / "results" / "compensation-vs-gains.md").read_text(encoding="utf-8")
+    summary = text[:text.index("## Best compensation per cell")]
+    assert summary.count("(gains = ") == 9  # one table per gain pair of the spec
+    assert text == summary.rstrip("\n") + "\n\n" + gm.maps(summary) + "\n"

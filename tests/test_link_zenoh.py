@@ -86,23 +86,26 @@ def pair():
 
 
 def _hello_welcome(robot, master):
+    """The robot's arrival of one HELLO from ``master`` (HELLOs are repeated: those sent
+    before the peers connect are lost, and later copies, or another master's, are passed
+    over)."""
     hello = (P.Architecture.POSITION, 0.001, P.new_nonce(), 0.0, 0.0, 0, 1.0, 100, 10)
     end = time.monotonic() + 20
-    arr = None
-    while arr is None and time.monotonic() < end:  # HELLOs before the peers connect are lost
+    while time.monotonic() < end:
         master.send(P.Kind.HELLO, hello)
         master.wait(0.1)
         robot.wait(0.1)
         robot.take_newest()
-        arr = robot.control.popleft() if robot.control else None
-    assert arr is not None and arr.datagram.kind == P.Kind.HELLO, robot.stats()
-    return arr
+        while robot.control:
+            arr = robot.control.popleft()
+            if arr.datagram.kind == P.Kind.HELLO and arr.source == master.reply_key:
+                return arr
+    raise AssertionError(f"no HELLO from {master.reply_key} within 20 s: {robot.stats()}")
 
 
 def test_a_session_over_zenoh_checks_every_datagram_as_udp_does(pair):
     robot, (master, _) = pair
-    hello = _hello_welcome(robot, master)
-    assert hello.source == master.reply_key  # the master is answered on its own key
+    hello = _hello_welcome(robot, master)  # its source: the master's own reply key
     session, key = 7, b"k" * 32
     robot.set_session(session, key, hello.source)
     robot.send(P.Kind.WELCOME, (P.new_nonce(), 100), to=hello.source)
@@ -149,7 +152,12 @@ def test_a_second_master_is_answered_on_its_own_key_only(pair):
 def test_split_run_over_zenoh_completes_and_records_the_link(tmp_path):
     robot, addr = start_robot(tmp_path / "robot", listen="zenoh+tcp://127.0.0.1:0/test")
     assert addr.startswith("zenoh+tcp://127.0.0.1:") and addr.endswith("/test")
-    cmd = master_cmd(addr, tmp_path / "master", 1.5)
+    # a loop that a bursty link cannot destabilise: this test is about the transport. On a
+    # busy machine zenoh's receiving threads wait for the CPU and deliver the feedback in
+    # bursts (half of the cycles without a fresh sample beside two CPU-bound processes),
+    # which the tracking loop of the UDP test (a 10 mm sine, 20 ms on top) does not survive
+    cmd = master_cmd(addr, tmp_path / "master", 1.5, "--set", "trajectory.kind=hold",
+                     "--set", "link.round_trip.delay_s=0", "--set", "controller.kind=none")
     cmd[cmd.index("link.transport=udp")] = "link.transport=zenoh"
     m = subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT)
     rc, out, err = finish(robot)

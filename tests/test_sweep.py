@@ -350,6 +350,40 @@ def test_dask_cluster_gives_the_same_table_as_the_process_pool(tmp_path):
     assert comparable(tmp_path / "dask") == comparable(tmp_path / "pool")
 
 
+def _echo_task(task):
+    return task
+
+
+def test_dask_keys_never_repeat_between_the_plan_and_the_points():
+    """A sweep calls engine.run() twice (the plan, then the points). Each call counted its task
+    keys from 0, and a key the scheduler still held from the plan handed the points its old
+    result: once in about eight loaded runs, ``ValueError: too many values to unpack`` (a
+    plan result read as a point's row). Keys are the engine's now, every one new."""
+    distributed = pytest.importorskip("distributed")
+    from hil.sweep.engines import DaskCluster
+
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  protocol="tcp://", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        engine = DaskCluster(cluster.scheduler_address, inflight=2)
+        keys: list[str] = []
+        submit = engine.client.submit
+
+        def recording_submit(*args, **kwargs):
+            keys.append(kwargs["key"])
+            return submit(*args, **kwargs)
+
+        engine.client.submit = recording_submit  # type: ignore[method-assign]
+        try:
+            first = sorted(engine.run(_echo_task, [("plan", i) for i in range(5)], None))
+            second = sorted(engine.run(_echo_task, [("point", i) for i in range(5)], None))
+        finally:
+            engine.close()
+    assert first == [("plan", i) for i in range(5)]
+    assert second == [("point", i) for i in range(5)]  # its own results, none of the plan's
+    assert len(keys) == 10 and len(set(keys)) == 10, keys
+
+
 def test_cli_sweep_end_to_end(tmp_path, capsys):
     p = write(tmp_path, TINY.replace("seed: [0, 1]", "seed: [0]"))
     out = tmp_path / "out"

@@ -270,6 +270,14 @@ class DaskCluster:
         self.workers = max(1, sum(self.client.nthreads().values()))
         self.inflight = int(inflight or INFLIGHT_PER_WORKER * self.workers)
         self._tag = uuid.uuid4().hex[:8]
+        # one count per engine, not per run(): a sweep calls run() twice (the plan, then the
+        # points), and a key the scheduler still holds from the first call would hand the
+        # second one its old result (a plan result read as a point's row)
+        self._counter = itertools.count()
+
+    def next_key(self) -> str:
+        """A task key no earlier submission of this engine has used."""
+        return f"hil-sweep-{self._tag}-{next(self._counter)}"
 
     def describe(self) -> dict:
         return {"kind": self.kind, "scheduler": self.address, "workers": self.workers,
@@ -284,11 +292,10 @@ class DaskCluster:
 
         take = _chunker(tasks, chunk)
         owner: dict = {}
-        counter = itertools.count()
 
         def submit(part: list):
             fut = self.client.submit(apply_chunk, fn, part, pure=False,
-                                     key=f"hil-sweep-{self._tag}-{next(counter)}")
+                                     key=self.next_key())
             owner[fut.key] = (fut, part)
             return fut
 

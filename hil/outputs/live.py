@@ -8,10 +8,14 @@ The channels are the MCAP file's (:mod:`hil.outputs.channels`: ``/samples``, ``/
 timing).
 
 The loop never waits for the view: at a decimated cycle it copies the row into a bounded queue
-(:data:`QUEUE_ROWS`; a full queue drops the row and counts it) and goes on. A thread of its own
-wakes ``rate_hz`` times a wall-clock second, takes what is queued and publishes the newest
-:data:`ROWS_PER_WAKE` rows (more were queued only when the session runs faster than real time,
-in lockstep: those are dropped and counted); it encodes nothing while no client is subscribed.
+(:data:`QUEUE_ROWS`; a full queue drops the row and counts it), wakes the view's thread and
+goes on. The thread publishes at once, so that its work (encoding, the SDK's calls, all under
+the interpreter lock) falls in the slack of the period the loop has just begun to wait out,
+not across the loop's next wake-up; then it rests :data:`REST` of ``1 / rate_hz`` before it
+takes the next wake, so it publishes at most about ``rate_hz`` times a wall-clock second. Each
+time it publishes the newest :data:`ROWS_PER_WAKE` rows queued (more were queued only when
+the session runs faster than real time, in lockstep: those are dropped and counted); it
+encodes nothing while no client is subscribed.
 The SDK sends from its own threads and drops the oldest messages for a client that does not
 keep up (its per-client backlog), so a slow or vanished client never reaches the loop.
 ``run.json`` ``live`` keeps the counts.
@@ -36,6 +40,8 @@ DEFAULT_RATE_HZ = 50.0
 QUEUE_ROWS = 256
 #: rows published per wake-up at most (the newest; 2 absorbs a late wake-up in real time)
 ROWS_PER_WAKE = 2
+#: the share of the publishing period the thread rests after it has published
+REST = 0.8
 
 
 class LiveError(ValueError):
@@ -114,6 +120,7 @@ class LiveView:
         self._events: Any = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self.every = 1
         self.name = name
         self.offered = 0
@@ -153,6 +160,8 @@ class LiveView:
             self.dropped_queue_full += 1
             return
         self._queue.append(row.copy())
+        if not self._wake.is_set():  # a flag read; set() takes a lock (lockstep offers often)
+            self._wake.set()
 
     def offer_range(self, rec: np.ndarray, k0: int, k1: int) -> None:
         """The decimated rows among cycles ``k0:k1`` of the ring record buffer ``rec``."""
@@ -163,9 +172,15 @@ class LiveView:
 
     # -- the publishing thread ---------------------------------------------------------------
     def _run(self) -> None:
-        period = 1.0 / self.rate_hz
-        while not self._stop.wait(period):
+        rest = REST / self.rate_hz
+        while True:
+            self._wake.wait()  # a row offered, or the end
+            self._wake.clear()
+            if self._stop.is_set():
+                break
             self._publish()
+            if self._stop.wait(rest):
+                break
         self._publish()
 
     def _publish(self) -> None:
@@ -208,6 +223,7 @@ class LiveView:
         """Stop the publishing thread (what is queued is published first), send the stop
         event; returns the counts for run.json (the server stays up until :meth:`close`)."""
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
         self._event(self.last_t if t is None else t, "stop", outcome, stop_reason, {})
@@ -223,6 +239,7 @@ class LiveView:
     def close(self) -> None:
         """Stop the server (clients see the connection close)."""
         self._stop.set()
+        self._wake.set()
         try:
             self.server.stop()
         except Exception:  # noqa: BLE001 (the session is over)

@@ -267,10 +267,11 @@ class ScriptedMaster:
         self.addr = (host, int(port))
         self.t = UdpTransport(("127.0.0.1", 0), peer=self.addr)
         self.sent: list[bytes] = []
+        self.nonce = b""
 
     def handshake(self) -> None:
         t = self.t
-        nonce = P.new_nonce()
+        nonce = self.nonce = P.new_nonce()
         t_end = time.monotonic() + 30
         while time.monotonic() < t_end:
             t.send(P.Kind.HELLO, (P.Architecture.POSITION, 0.001, nonce, 0.0, 0.0, 0, 1.0, 50, 0))
@@ -403,6 +404,40 @@ def test_two_namespaces_joined_by_a_veth_pair(tmp_path):
     finally:
         for ns in created:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def test_a_replayed_hello_does_not_replace_the_pending_session(tmp_path):
+    """A HELLO copied off the wire and sent from elsewhere while its session waits for the
+    first command (before the fix it made a new session with the copier, and the real master's
+    commands were then foreign): counted as replayed, no answer, the real master attaches."""
+    robot, addr = start_robot(tmp_path / "robot", "--wait", "30")
+    real, copier = ScriptedMaster(addr), ScriptedMaster(addr)
+    real_port = real.t.address[1]
+    try:
+        real.handshake()
+        hello = P.pack(P.handshake_key(b""), P.Kind.HELLO, 0, 1, 0.0,
+                       payload=(P.Architecture.POSITION, 0.001, real.nonce, 0.0, 0.0, 0, 1.0,
+                                50, 0))
+        for _ in range(3):
+            copier.raw(hello)
+        copier.t.wait(0.5)
+        copier.t.take_newest()
+        assert not copier.t.control  # no WELCOME for a copy
+        for _ in range(30):  # the robot attaches on the first and applies them
+            real.command(0.0)
+            time.sleep(0.01)
+        for _ in range(3):
+            real.t.send(P.Kind.BYE, "replay test done")
+    finally:
+        rc, out, err = finish(robot)
+        real.t.close()
+        copier.t.close()
+    assert rc == 0, out + err
+    rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
+    assert rj["master"] == f"127.0.0.1:{real_port}", out + err
+    assert rj["link"]["replayed"] >= 3
+    rows = np.genfromtxt(tmp_path / "robot" / "robot.csv", delimiter=",", names=True)
+    assert np.any(rows["applied_seq"] >= 0)  # the real master's commands were applied
 
 
 def test_hellos_with_bad_terms_are_refused(tmp_path):

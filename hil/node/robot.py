@@ -27,6 +27,7 @@ import math
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO, cast
@@ -52,6 +53,8 @@ ROBOT_COLUMNS = ("t", "x", "v", "f_applied", "f_dis", "f_ext_est", "f_ext", "u_d
 FLUSH_ROWS = 1024
 #: BYE datagrams sent at the end (one may be lost)
 BYE_COPIES = 3
+#: HELLO nonces remembered against replays (one per session made; a node serves one session)
+NONCES_KEPT = 256
 
 
 @dataclass
@@ -107,6 +110,8 @@ class RobotNode:
         self.hold = arming_hold_force(cfg, cfg.realtime.arming_force)
         self.attached: _Attached | None = None
         self.refused = 0
+        #: the nonces of the HELLOs this node has made a session for (a copy is a replay)
+        self._nonces: deque[bytes] = deque(maxlen=NONCES_KEPT)
         self.signal: int | None = None
         self.figures: dict = {}
         self._rows = np.full((FLUSH_ROWS, len(ROBOT_COLUMNS)), np.nan)
@@ -165,9 +170,12 @@ class RobotNode:
 
             restore()
             self._bye(f"robot node {outcome}" + (f": {reason}" if reason else ""))
-            for s, h in old.items():
-                signal.signal(s, h)
-        summary = self._summary(outcome, reason, started, disabled_at, clock)
+            try:
+                # robot.json before the handlers go back: a signal now is only noted
+                summary = self._summary(outcome, reason, started, disabled_at, clock)
+            finally:
+                for s, h in old.items():
+                    signal.signal(s, h)
         self.transport.close()
         return RobotResult(outcome, reason, summary)
 
@@ -207,6 +215,11 @@ class RobotNode:
         if a is not None and a.peer == arr.source and a.master_nonce == nonce:
             self._welcome(a)  # the master repeats a HELLO whose answer it missed
             return
+        if nonce in self._nonces:
+            # a copy of a HELLO a session was made for, from elsewhere or after its session:
+            # a replay, which must not replace the pending session (nor earn an answer)
+            self.transport.counts["replayed"] += 1
+            return
         why = ""
         if a is not None and a.active:
             why = (f"refused: a master ({_peer_text(a.peer)}) is attached to this robot "
@@ -226,6 +239,7 @@ class RobotNode:
             self.transport.send(P.Kind.REFUSE, why, to=arr.source)
             return
         session, rn = P.new_session_id(), P.new_nonce()
+        self._nonces.append(nonce)
         key = P.session_key(self.psk, nonce, rn, session)
         self.attached = _Attached(session, key, arr.source, nonce, rn, hello)
         self.transport.set_session(session, key, arr.source)

@@ -189,9 +189,10 @@ class ZenohTransport(Transport):
     def _publisher(self, key: str) -> Any:
         pub = self._pubs.get(key)
         if pub is None:
-            if len(self._pubs) >= 4:  # a robot that has answered many HELLOs keeps a few
-                _, old = self._pubs.popitem()
-                old.undeclare()
+            if len(self._pubs) >= 4:  # a robot that has answered many HELLOs keeps a few:
+                # the oldest goes, never the attached master's
+                oldest = next(k for k in self._pubs if k != self.peer)
+                self._pubs.pop(oldest).undeclare()
             zenoh = self._zenoh
             pub = self.z.declare_publisher(key, express=True,
                                            congestion_control=zenoh.CongestionControl.DROP)

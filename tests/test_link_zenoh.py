@@ -200,3 +200,31 @@ def test_without_eclipse_zenoh_the_config_says_what_to_install(monkeypatch):
                     ["clock=realtime", "link.transport=zenoh",
                      "link.robot=zenoh+tcp://127.0.0.1:7447"])
     assert "link.transport" in str(e.value) and "smith-hil[zenoh]" in str(e.value)
+
+
+def test_the_attached_master_is_still_reached_after_many_refused_ones(pair):
+    """The robot keeps a publisher for a few reply keys only (the oldest goes first). Masters
+    refused before and after the attached one must not cost it its publisher (the cache once
+    dropped the newest entry: the attached master's, when it came after three refusals), and
+    it is still reached."""
+    robot, (first, _) = pair
+    others = [master_transport(robot.url, "udp://127.0.0.1:0", KEY) for _ in range(6)]
+    try:
+        for m in others[:3]:
+            h = _hello_welcome(robot, m)
+            robot.send(P.Kind.REFUSE, "refused: not yet", to=h.source)
+        h1 = _hello_welcome(robot, first)
+        robot.set_session(5, b"a" * 32, h1.source)
+        robot.send(P.Kind.WELCOME, (P.new_nonce(), 100), to=h1.source)
+        kept = robot._pubs[h1.source]
+        for m in others[3:]:
+            h = _hello_welcome(robot, m)
+            robot.send(P.Kind.REFUSE, "refused: a master is attached", to=h.source)
+        assert robot._pubs.get(h1.source) is kept  # never re-declared
+        first.set_session(5, b"a" * 32, first.robot_key)
+        robot.send(P.Kind.FEEDBACK, (0.0,) * 7 + (0,))
+        fb = _take(first, lambda a: a.datagram.kind == P.Kind.FEEDBACK)
+        assert fb.datagram.session == 5
+    finally:
+        for m in others:
+            m.close()

@@ -154,8 +154,8 @@ def test_split_run_over_zenoh_completes_and_records_the_link(tmp_path):
     assert addr.startswith("zenoh+tcp://127.0.0.1:") and addr.endswith("/test")
     # a loop that a bursty link cannot destabilise: this test is about the transport. On a
     # busy machine zenoh's receiving threads wait for the CPU and deliver the feedback in
-    # bursts (half of the cycles without a fresh sample beside two CPU-bound processes),
-    # which the tracking loop of the UDP test (a 10 mm sine, 20 ms on top) does not survive
+    # bursts (link p99 4-7 ms beside two CPU-bound processes); the tracking loop with 20 ms
+    # on top and the CDOB went to the soft limit 3 of 3 times there (3 of 3 completed over UDP)
     cmd = master_cmd(addr, tmp_path / "master", 1.5, "--set", "trajectory.kind=hold",
                      "--set", "link.round_trip.delay_s=0", "--set", "controller.kind=none")
     cmd[cmd.index("link.transport=udp")] = "link.transport=zenoh"

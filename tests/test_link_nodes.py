@@ -294,6 +294,11 @@ class ScriptedMaster:
     def raw(self, data: bytes) -> None:
         self.t.sock.sendto(data, self.addr)
 
+    def bye(self, reason: str) -> None:
+        """End the session as a master does (BYE three times: one may be lost)."""
+        for _ in range(3):
+            self.t.send(P.Kind.BYE, reason)
+
 
 def test_flood_of_forged_replayed_and_oversized_datagrams_applies_none(tmp_path):
     robot, addr = start_robot(tmp_path / "robot", "--watchdog-cycles", "100000")
@@ -326,8 +331,7 @@ def test_flood_of_forged_replayed_and_oversized_datagrams_applies_none(tmp_path)
             if i % 4 == 0:
                 m.command(0.0)
                 time.sleep(0.001)
-        for _ in range(3):
-            m.t.send(P.Kind.BYE, "flood test done")
+        m.bye("flood test done")
     finally:
         rc, out, err = finish(robot)
         m.t.close()
@@ -426,8 +430,7 @@ def test_a_replayed_hello_does_not_replace_the_pending_session(tmp_path):
         for _ in range(30):  # the robot attaches on the first and applies them
             real.command(0.0)
             time.sleep(0.01)
-        for _ in range(3):
-            real.t.send(P.Kind.BYE, "replay test done")
+        real.bye("replay test done")
     finally:
         rc, out, err = finish(robot)
         real.t.close()

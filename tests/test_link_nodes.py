@@ -274,7 +274,8 @@ class ScriptedMaster:
         nonce = self.nonce = P.new_nonce()
         t_end = time.monotonic() + 30
         while time.monotonic() < t_end:
-            t.send(P.Kind.HELLO, (P.Architecture.POSITION, 0.001, nonce, 0.0, 0.0, 0, 1.0, 50, 0))
+            t.send(P.Kind.HELLO, (P.Architecture.POSITION, 0.001, nonce, 0.0, 0.0, 0, 1.0, 50, 0,
+                                      P.NO_TERMS))
             t.wait(0.2)
             t.take_newest()
             while t.control:
@@ -421,7 +422,7 @@ def test_a_replayed_hello_does_not_replace_the_pending_session(tmp_path):
         real.handshake()
         hello = P.pack(P.handshake_key(b""), P.Kind.HELLO, 0, 1, 0.0,
                        payload=(P.Architecture.POSITION, 0.001, real.nonce, 0.0, 0.0, 0, 1.0,
-                                50, 0))
+                                50, 0, P.NO_TERMS))
         for _ in range(3):
             copier.raw(hello)
         copier.t.wait(0.5)
@@ -457,7 +458,8 @@ def test_hellos_with_bad_terms_are_refused(tmp_path):
             t_end = time.monotonic() + 30
             got = None
             while got is None and time.monotonic() < t_end:
-                m.t.send(P.Kind.HELLO, (arch, ts, P.new_nonce(), 0.0, loss, 0, max_delay, 50, 0))
+                m.t.send(P.Kind.HELLO, (arch, ts, P.new_nonce(), 0.0, loss, 0, max_delay, 50, 0,
+                                               P.NO_TERMS))
                 m.t.wait(0.2)
                 m.t.take_newest()
                 while m.t.control:

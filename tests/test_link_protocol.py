@@ -38,10 +38,14 @@ def _drain(t, timeout_s: float = 5.0, want: int = 1):
 
 
 def test_pack_unpack_round_trip_every_kind():
-    cases = {P.Kind.HELLO: (1, 0.001, b"n" * 16, 0.0, 0.0, 3, 1.0, 50, 1000),
+    cases = {P.Kind.HELLO: (1, 0.001, b"n" * 16, 0.0, 0.0, 3, 1.0, 50, 1000,
+                            b"t" * 16),
              P.Kind.WELCOME: (b"r" * 16, 50), P.Kind.COMMAND: (1.5, 0.1, P.CMD_ARMING),
              P.Kind.FEEDBACK: (0.01, 0.2, -0.3, 1.0, 2.0, float("nan"), 0.1, 3),
+             P.Kind.BCOMMAND: tuple(0.5 * i for i in range(P.BILATERAL_FWD + 1)) + (1,),
+             P.Kind.BFEEDBACK: tuple(-0.25 * i for i in range(P.BILATERAL_BWD + 2)) + (6,),
              P.Kind.REFUSE: "refused: why", P.Kind.BYE: "done"}
+    assert set(cases) == set(P.Kind)
     for kind, payload in cases.items():
         data = P.pack(KEY, kind, 9, 42, 1.25, 41, 0.0005, payload)
         assert len(data) <= P.MAX_DATAGRAM
@@ -144,7 +148,7 @@ def test_transport_counts_forged_replayed_oversized_wrong_session_foreign():
 def test_handshake_kinds_go_to_control_with_the_handshake_key():
     a, b = _pair()
     try:
-        b.send(P.Kind.HELLO, (1, 0.001, b"n" * 16, 0.0, 0.0, 0, 1.0, 50, 10))
+        b.send(P.Kind.HELLO, (1, 0.001, b"n" * 16, 0.0, 0.0, 0, 1.0, 50, 10, P.NO_TERMS))
         assert _drain(a) is None
         assert len(a.control) == 1 and a.control[0].datagram.kind == P.Kind.HELLO
     finally:
@@ -230,13 +234,19 @@ def test_udp_transport_config_checks():
     assert load_config(path).link.transport == "emulated"  # the default is unchanged
 
 
-def test_bilateral_over_a_real_link_is_refused_in_one_line():
+def test_bilateral_over_a_real_link_needs_the_wall_clock_and_the_robots_address():
     from hil.bilateral import load_bilateral
     from hil.config import ConfigError
 
-    with pytest.raises(ConfigError, match="bilateral scenario runs over the emulated link"):
-        load_bilateral("configs/scenarios/bilateral5b-self-correcting-sine.yaml",
-                       ["link.transport=udp"])
+    path = "configs/scenarios/bilateral5b-self-correcting-sine.yaml"
+    with pytest.raises(ConfigError, match="runs on the wall clock: set clock: realtime") as e:
+        load_bilateral(path, ["link.transport=udp", "link.robot=udp://127.0.0.1:47000"])
+    assert e.value.key == "clock"
+    with pytest.raises(ConfigError, match="needs the robot node's address"):
+        load_bilateral(path, ["link.transport=udp", "clock=realtime"])
+    loaded = load_bilateral(path, ["link.transport=udp", "link.robot=udp://127.0.0.1:47000",
+                                   "clock=realtime"])
+    assert loaded.master.link.transport == "udp" and loaded.master.clock == "realtime"
 
 
 def test_command_datagram_bytes_as_documented():
@@ -246,14 +256,14 @@ def test_command_datagram_bytes_as_documented():
     data = P.pack(KEY, P.Kind.COMMAND, 0x0102030405060708, 42, 1.5, 41, 0.25, (2.0, 0.125, 1))
     expected = bytes.fromhex(
         "534c"  # magic "SL"
-        "01" "04"  # version 1, COMMAND
+        "02" "04"  # version 2, COMMAND
         "0807060504030201"  # session
         "2a00000000000000"  # seq 42
         "000000000000f83f"  # send time 1.5 s
         "2900000000000000"  # echo seq 41
         "000000000000d03f"  # echo held 0.25 s
         "0000000000000040" "000000000000c03f" "01000000"  # u 2 N, delay 0.125 s, flags
-        "c773183756abf9fc33f2309a57d1c148a507c347f3ea9cf76630017565bf68ee")  # HMAC-SHA256
+        "020e9846e583378f176b9dab0a600b5f22bf06e5d5bcbfb0bf418ac3dbfce2f3")  # HMAC-SHA256
     assert data == expected
     assert len(data) == P.HEADER.size + P.COMMAND.size + P.TAG_SIZE == 96
 

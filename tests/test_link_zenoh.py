@@ -89,7 +89,8 @@ def _hello_welcome(robot, master):
     """The robot's arrival of one HELLO from ``master`` (HELLOs are repeated: those sent
     before the peers connect are lost, and later copies, or another master's, are passed
     over)."""
-    hello = (P.Architecture.POSITION, 0.001, P.new_nonce(), 0.0, 0.0, 0, 1.0, 100, 10)
+    hello = (P.Architecture.POSITION, 0.001, P.new_nonce(), 0.0, 0.0, 0, 1.0, 100, 10,
+             P.NO_TERMS)
     end = time.monotonic() + 20
     while time.monotonic() < end:
         master.send(P.Kind.HELLO, hello)

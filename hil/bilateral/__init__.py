@@ -21,7 +21,7 @@ import os
 import socket
 import urllib.parse
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, Optional
 
@@ -474,10 +474,11 @@ def _axis_config(cfg: BilateralConfig, role: str, base: Path, origin: Origin | N
         merged = _deep_merge(merged, plant)
     axis: RunConfig = build(RunConfig, merged)
     if axis.link.transport != "emulated":
-        raise ConfigError(f"link.transport {axis.link.transport}: a bilateral scenario runs over "
-                          f"the emulated link only for now (link protocol 1 carries the "
-                          f"single-axis architecture; docs/link-protocol.md)", "link.transport",
-                          _origin_for(merged, "link"))
+        # a split loop (hil.node.bilateral_master): the scenario's clock is the wall clock's
+        if cfg.clock != "realtime":
+            raise ConfigError(f"link.transport {axis.link.transport} runs on the wall clock: "
+                              f"set clock: realtime (or hil run --realtime)", "clock", origin)
+        axis = replace(axis, clock="realtime")
     validate(axis, lambda key: _origin_for(merged, key))
     if axis.drive.kind not in ("direct", "serial", "canopen"):
         raise ConfigError(f"the {role} drive is {axis.drive.kind!r}: bilateral sessions run on "

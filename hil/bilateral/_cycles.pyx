@@ -25,6 +25,11 @@
 8. :meth:`_Core._record`: one row of ``loop.rec`` (``hil.bilateral.COLUMNS``); the passivity
    methods' energies in ``loop.energy`` (``hil.bilateral.ENERGY_COLUMNS``).
 
+:class:`SplitStages` runs one side's stages of the same cycle on a node of a loop split over a
+real link (the robot node: 2, 3 and the slave's half of 7; the master node: the master's half of
+2, 4 to 6, the master's half of 7 and 8), the packets crossing the transport instead of the
+delay lines.
+
 The methods' kernels (``_wave.pxd``, ``_tdpa.pxd``, ``_cdob.pxd``, ``_rls.pxd``, ...) are
 inline functions over small structs, each readable alone (docs/bilateral.md, a section each).
 
@@ -121,6 +126,7 @@ cdef struct CycleVars:
     double a_m, u_m  # the master's acceleration reference [m/s^2] and force [N]
     double xh_op, f_h  # the operator's intention [m] and hand force [N]
     double f_m, f_s  # the forces commanded (u + f_dis, clamped) [N]
+    double f_pm, f_ps  # the port forces the passivity observers see [N]
 
 
 cdef class _Core:
@@ -309,11 +315,17 @@ cdef class _Core:
 
     cdef void _measure(self, CycleVars* cv) noexcept nogil:
         """Both axes' DOB/RFOB at the sampled positions."""
+        self._measure_master(cv)
+        self._measure_slave(cv)
+
+    cdef void _measure_master(self, CycleVars* cv) noexcept nogil:
         self.rm.measure(cv.x_m)
-        self.rs.measure(cv.x_s)
         cv.v_m = self.rm.v
-        cv.v_s = self.rs.v
         cv.fh_m = -self.rm.f_ext_est
+
+    cdef void _measure_slave(self, CycleVars* cv) noexcept nogil:
+        self.rs.measure(cv.x_s)
+        cv.v_s = self.rs.v
         cv.fh_s = -self.rs.f_ext_est
         if self.fs_noisy:
             cv.fh_s = cv.fh_s + self.fs_noise[cv.k]
@@ -671,37 +683,53 @@ cdef class _Core:
         cv.f_h = self.kh * (cv.xh_op - cv.x_m) + self.bh * (vh_op - cv.v_m)
 
     cdef void _actuate(self, CycleVars* cv) noexcept nogil:
-        """The operator's hand; each axis's force u + f_dis (non-finite to 0, clamped)."""
-        cdef double f_pm, f_ps
+        """The operator's hand; each axis's force u + f_dis (non-finite to 0, clamped); the
+        passivity observers on the forces applied (their energies recorded)."""
+        self._actuate_master(cv)
+        self._actuate_slave(cv)
+        if self.tdpa and self.record_energy:
+            if self.pool_mode:
+                self._record_pool(cv.k, cv.f_pm, cv.f_ps)
+            else:
+                self._record_tdpa(cv.k, cv.f_pm, cv.f_ps)
+
+    cdef void _actuate_master(self, CycleVars* cv) noexcept nogil:
+        """The master's half of :meth:`_actuate`: the operator's hand, the master's force
+        ``f_m``, its passivity observer."""
         self._operator(cv)
         if self.wave:
             # no DOB inside the wave port: the port force and the identified bias cancelled
             # (-model = f_dis + f_ext_est), the hand and the wall act on the axes themselves
             cv.f_m = _clamped(cv.u_m + (self.rm.f_dis + self.rm.f_ext_est), self.m_lim)
-            cv.f_s = _clamped(cv.u_s + (self.rs.f_dis + self.rs.f_ext_est), self.s_lim)
         else:
             cv.f_m = _clamped(cv.u_m + (self.rm.f_dis if self.rm.dob_enabled else 0.0),
                               self.m_lim)
+        self.rm.f_prev = cv.f_m
+        if self.tdpa:
+            # the observer on the force applied (after the clamp): the motor's force less
+            # the DOB's, plus the reaction force it feeds through
+            cv.f_pm = cv.f_m - (self.rm.f_dis if self.rm.dob_enabled else 0.0) + cv.fh_m
+            if self.pool_mode:
+                pool_observe(&self.qm, cv.f_pm, cv.v_m, self.ts, self.delay)
+            else:
+                tdpa_observe(&self.pm, cv.f_pm, cv.v_m, self.ts)
+
+    cdef void _actuate_slave(self, CycleVars* cv) noexcept nogil:
+        """The slave's half of :meth:`_actuate`: the slave's force ``f_s``, its passivity
+        observer (the delay in use as the master last sent it)."""
+        if self.wave:
+            cv.f_s = _clamped(cv.u_s + (self.rs.f_dis + self.rs.f_ext_est), self.s_lim)
+        else:
             cv.f_s = _clamped(cv.u_s + (self.rs.f_dis if self.rs.dob_enabled else 0.0),
                               self.s_lim)
-        self.rm.f_prev = cv.f_m
         self.rs.f_prev = cv.f_s
         if self.tdpa:
-            # the observers on the forces applied (after the clamp): the motor's force less
-            # the DOB's, plus the reaction force it feeds through
-            f_pm = cv.f_m - (self.rm.f_dis if self.rm.dob_enabled else 0.0) + cv.fh_m
-            f_ps = cv.f_s - (self.rs.f_dis if self.rs.dob_enabled else 0.0) + cv.fh_s
+            cv.f_ps = cv.f_s - (self.rs.f_dis if self.rs.dob_enabled else 0.0) + cv.fh_s
             if self.pool_mode:
-                pool_observe(&self.qm, f_pm, cv.v_m, self.ts, self.delay)
-                pool_observe(&self.qs, f_ps, cv.v_s, self.ts,
+                pool_observe(&self.qs, cv.f_ps, cv.v_s, self.ts,
                              self.rxm[F_DELAY] if isfinite(self.rxm[F_DELAY]) else 0.0)
-                if self.record_energy:
-                    self._record_pool(cv.k, f_pm, f_ps)
             else:
-                tdpa_observe(&self.pm, f_pm, cv.v_m, self.ts)
-                tdpa_observe(&self.ps, f_ps, cv.v_s, self.ts)
-                if self.record_energy:
-                    self._record_tdpa(cv.k, f_pm, f_ps)
+                tdpa_observe(&self.ps, cv.f_ps, cv.v_s, self.ts)
 
     cdef void _record_pool(self, Py_ssize_t k, double f_pm, double f_ps) noexcept nogil:
         cdef double* e = &self.energy[k, 0]
@@ -842,6 +870,125 @@ def run_cycles(loop, should_stop):
     finally:
         core.write_back(loop)
     return outcome, reason, cv.k
+
+
+cdef class SplitStages:
+    """One node's half of the bilateral cycle, for a loop split over a real link
+    (:mod:`hil.node.bilateral`): the same stages, in the same order, as :func:`run_cycles`
+    runs for that side, with the other side's packet as the transport delivered it.
+
+    ``side`` ``"slave"`` (the robot node): :meth:`slave_cycle` measures the slave, takes the
+    master's packet (or None: nothing new), runs the slave's law and its passivity
+    controller, fills :attr:`bwd` (``BWD_N`` values) and returns the slave's force.
+    ``side`` ``"master"``: :meth:`master_receive` measures the master and takes the slave's
+    packet, returning the estimator's inputs; :meth:`master_control` (the estimator's raw
+    estimate [s] or nan) runs the delay, the compensation, the master's law and actuation,
+    fills :attr:`fwd` (``FWD_N``), writes row ``k`` of ``loop.rec`` and returns the force for
+    the master drive (the controller's plus the operator's hand) [N].
+
+    On the master's rows the slave's columns (``x_s``, ``v_s``, ``f_hat_s``, the penetration)
+    are the slave's values as received, ``u_s`` and ``x_m_rx``/``f_hat_m_rx`` are nan (the
+    robot node records its own). The passivity methods' energies are not recorded
+    (``loop.energy``), each node holding only its own port.
+    """
+    cdef _Core core
+    cdef CycleVars cv
+    cdef readonly str side
+    cdef readonly object fwd, bwd
+    cdef Py_ssize_t n
+    cdef double ts
+
+    def __init__(self, loop, str side):
+        if side not in ("master", "slave"):
+            raise ValueError(f"side {side!r}: master or slave")
+        self.core = _Core(loop)
+        self.core.record_energy = False
+        self.side = side
+        self.n = loop.n
+        self.ts = loop.ts
+        self.fwd = self.core.fwd_pkt.base
+        self.bwd = self.core.bwd_pkt.base
+        self.cv.raw = NAN
+        self.cv.u_s = NAN
+        if side == "master":
+            # what the slave received is not known here
+            self.core.rxm[F_X] = NAN
+            self.core.rxm[F_F] = NAN
+
+    cdef void _at(self, Py_ssize_t k):
+        # the arrays indexed by cycle (noise, force reference, true surface) end at n - 1
+        self.cv.k = k if k < self.n else self.n - 1
+        if self.cv.k < 0:
+            self.cv.k = 0
+        self.cv.t = k * self.ts
+
+    def slave_cycle(self, Py_ssize_t k, double x_s, pkt):
+        """Cycle ``k`` of the slave at its sampled position ``x_s`` [m], ``pkt`` the master's
+        newest packet delivered this cycle (``FWD_N`` values) or None: the slave's force
+        [N] (``u_s + f_dis``, clamped; the drive's command). :attr:`bwd` holds the packet to
+        send."""
+        cdef double[::1] p
+        self._at(k)
+        self.cv.x_s = x_s
+        self.core._measure_slave(&self.cv)
+        if pkt is not None:
+            p = np.ascontiguousarray(pkt, dtype=float)
+            if p.shape[0] != FWD_N:
+                raise ValueError(f"a forward packet of {p.shape[0]} values: {FWD_N} expected")
+            self.core._slave_rx(&p[0])
+        self.core._slave(&self.cv)
+        self.core._actuate_slave(&self.cv)
+        return self.cv.f_s
+
+    def slave_values(self):
+        """The slave's last cycle: (v_s [m/s], f̂_s [N], u_s [N], f_dis [N])."""
+        return self.cv.v_s, self.cv.fh_s, self.cv.u_s, self.core.rs.f_dis
+
+    def master_receive(self, Py_ssize_t k, double x_m, pkt):
+        """Cycle ``k`` of the master at its sampled position ``x_m`` [m], ``pkt`` the slave's
+        newest packet delivered this cycle (``BWD_N`` values) or None: the estimator's
+        inputs (u_f, y_f)."""
+        cdef double[::1] p
+        self._at(k)
+        self.cv.x_m = x_m
+        self.core._measure_master(&self.cv)
+        if pkt is not None:
+            p = np.ascontiguousarray(pkt, dtype=float)
+            if p.shape[0] != BWD_N:
+                raise ValueError(f"a backward packet of {p.shape[0]} values: {BWD_N} expected")
+            self.core._master_rx(&p[0], self.cv.t)
+        self.core._echo_signals(&self.cv)
+        return self.cv.uf, self.cv.yf
+
+    def master_control(self, double raw, double f_env):
+        """The rest of the master's cycle after :meth:`master_receive`: ``raw`` the
+        estimator's estimate [s] (nan: none), ``f_env`` the slave's true environment force
+        as received [N] (recorded). Returns (the master drive's force [N], whether this was
+        the first accepted delay)."""
+        cdef bint first
+        cdef _Core core = self.core
+        self.cv.raw = raw
+        first = core._delay(&self.cv)
+        core._compensate(&self.cv)
+        core._master(&self.cv)
+        core._actuate_master(&self.cv)
+        self.cv.x_s = core.rxs[B_X]
+        self.cv.v_s = core.rxs[B_V]
+        self.cv.fh_s = core.rxs[B_F]
+        self.cv.u_s = NAN
+        core._record(&self.cv, f_env)
+        return self.cv.f_m + self.cv.f_h, first
+
+    @property
+    def forces_finite(self):
+        """Whether the last cycle's controller forces were finite (the run stops otherwise)."""
+        if self.side == "master":
+            return bool(isfinite(self.cv.u_m))
+        return bool(isfinite(self.cv.u_s))
+
+    def write_back(self, loop):
+        """The state the Python objects keep after the run (:meth:`_Core.write_back`)."""
+        self.core.write_back(loop)
 
 
 def highpass2_response(x, double a):

@@ -9,7 +9,7 @@ from hil.config import ConfigError
 from hil.scenarios import resolve
 
 
-def _load_if_bilateral(args):
+def load_if_bilateral(args):
     """The LoadedBilateral of ``args.config``, or None for a single-axis scenario."""
     from hil.bilateral import load_bilateral, scenario_is_bilateral
 
@@ -59,7 +59,7 @@ def cwd_paths(override: str) -> str:
 
 
 def maybe_check(args) -> int | None:
-    loaded = _load_if_bilateral(args)
+    loaded = load_if_bilateral(args)
     if loaded is None:
         return None
     c = loaded.cfg
@@ -97,9 +97,28 @@ def can_logs(loaded, path: str) -> dict[str, str]:
     return logs
 
 
+def _run_split(loaded, args, out: Path, logs: dict):
+    """The master node of a split bilateral loop (the slave at a robot node across the
+    link)."""
+    from hil.link.protocol import KeyError_
+    from hil.link.udp import AddressError
+    from hil.node.bilateral_master import run_bilateral_split
+    from hil.session import open_drive
+
+    if getattr(args, "live", None) is not None:
+        raise BadInput("--live: not yet for a split bilateral loop (link.transport "
+                       f"{loaded.cfg.link.transport}); run it in one process to watch it")
+    try:
+        kw = {"can_log": logs["master"]} if "master" in logs else {}
+        return run_bilateral_split(loaded, out, drive=open_drive(loaded.master, **kw),
+                                   handle_signals=True)
+    except (AddressError, KeyError_, ValueError, OSError) as exc:
+        raise BadInput(str(exc)) from None
+
+
 def maybe_run(args) -> int | None:
     """Run a bilateral scenario and return the exit code; None when it is not one."""
-    loaded = _load_if_bilateral(args)
+    loaded = load_if_bilateral(args)
     if loaded is None:
         return None
     from hil.bilateral_session import open_axes, plot_bilateral, run_bilateral
@@ -110,15 +129,18 @@ def maybe_run(args) -> int | None:
     check_buses({f"drives.{role}": (getattr(loaded, role).drive,
                                     _drive_file(loaded, role)) for role in ("master", "slave")})
     prepare_out(out, args.force)
-    live = start_live(args, loaded.name)
-    try:
-        res = run_bilateral(loaded, out, drives=open_axes(loaded, logs), handle_signals=True,
-                            live=live)
-    except (ValueError, OSError) as exc:  # a drive that cannot be built (its port, ...)
-        raise BadInput(str(exc)) from None
-    finally:
-        if live is not None:
-            live.close()
+    if loaded.cfg.link.transport != "emulated":
+        res = _run_split(loaded, args, out, logs)
+    else:
+        live = start_live(args, loaded.name)
+        try:
+            res = run_bilateral(loaded, out, drives=open_axes(loaded, logs),
+                                handle_signals=True, live=live)
+        except (ValueError, OSError) as exc:  # a drive that cannot be built (its port, ...)
+            raise BadInput(str(exc)) from None
+        finally:
+            if live is not None:
+                live.close()
     m = res.summary["metrics"]
     print(f"{loaded.name}: {res.outcome}" + (f" ({res.stop_reason})" if res.stop_reason else ""))
 
@@ -147,6 +169,13 @@ def maybe_run(args) -> int | None:
         print(f"  arming: {arming['cycles']} cycles, both exchanges median "
               f"{arming['exchange_median_s'] * 1e6:.0f} us, p99 "
               f"{arming['exchange_p99_s'] * 1e6:.0f} us")
+    link = res.summary.get("link", {})
+    if link.get("link_rtt_median_s") is not None:
+        tr = link["transport"]
+        print(f"  link: round trip median {link['link_rtt_median_s'] * 1e6:.0f} us, p99 "
+              f"{link['link_rtt_p99_s'] * 1e6:.0f} us (echo, real part); delivered "
+              f"{tr['delivered']}, superseded {tr['superseded']}, reordered {tr['reordered']}, "
+              f"late {tr['late']}, forged {tr['forged']}")
     t = res.summary["timing"]
     if loaded.cfg.clock == "realtime" and t.get("lateness_p99_s") is not None:
         print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "

@@ -1,5 +1,7 @@
 """``hil robot ROBOT.yaml --listen udp://HOST:PORT``: the robot node of a split loop (or
-``--listen zenoh+tcp://HOST:PORT[/PREFIX]`` for the zenoh transport)."""
+``--listen zenoh+tcp://HOST:PORT[/PREFIX]`` for the zenoh transport). Given a bilateral
+scenario, the node runs its slave drive and the slave's half of the bilateral law
+(:mod:`hil.node.bilateral_robot`); its master runs the same scenario."""
 from __future__ import annotations
 
 from hil.cli.common import BadInput, add_config_args, eprint, load
@@ -7,7 +9,9 @@ from hil.cli.common import BadInput, add_config_args, eprint, load
 
 def register(sub) -> None:
     p = sub.add_parser("robot", help="run the robot node (drive, DOB/RFOB, safety) for a "
-                                     "master across a UDP or zenoh link")
+                                     "master across a UDP or zenoh link; given a bilateral "
+                                     "scenario, its slave drive and the slave's half of the "
+                                     "law")
     add_config_args(p, "ROBOT.yaml")
     p.add_argument("--listen", metavar="ADDRESS", default="udp://127.0.0.1:47000",
                    help="address to serve: udp://HOST:PORT or zenoh+tcp://HOST:PORT[/PREFIX] "
@@ -26,18 +30,26 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from hil.cli.bilateral_run import load_if_bilateral
     from hil.link.protocol import KeyError_, read_key_file
     from hil.link.udp import AddressError
     from hil.node.robot import RobotNode
 
-    cfg = load(args, drive_file=args.drive)
     if args.watchdog_cycles is not None and args.watchdog_cycles < 2:
         raise BadInput(f"--watchdog-cycles {args.watchdog_cycles}: must be >= 2")
+    # a bilateral scenario: its slave drive and the slave's half of the law
+    loaded = load_if_bilateral(args)
+    cfg = loaded.slave if loaded is not None else load(args, drive_file=args.drive)
     try:
         psk = read_key_file(args.key_file) if args.key_file else b""
-        node = RobotNode(cfg, args.listen, psk, out_dir=args.out,
-                         watchdog_cycles=args.watchdog_cycles, wait_s=args.wait,
-                         handle_signals=True)
+        kw = {"out_dir": args.out, "watchdog_cycles": args.watchdog_cycles,
+              "wait_s": args.wait, "handle_signals": True}
+        if loaded is not None:
+            from hil.node.bilateral_robot import BilateralRobotNode
+
+            node: RobotNode = BilateralRobotNode(loaded, args.listen, psk, **kw)
+        else:
+            node = RobotNode(cfg, args.listen, psk, **kw)
     except (AddressError, KeyError_, OSError, ValueError) as exc:
         raise BadInput(str(exc)) from None
     print(f"robot node listening on {node.address} ({node.drive.kind} drive, "

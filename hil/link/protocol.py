@@ -10,13 +10,14 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
+import json
 import math
 import os
 import struct
 from dataclasses import dataclass
 
 MAGIC = b"SL"
-VERSION = 1
+VERSION = 2
 #: magic, version, type, session id, sequence, send time [s], echo sequence, echo held [s]
 HEADER = struct.Struct("<2sBBQQdqd")
 TAG_SIZE = 32
@@ -38,12 +39,25 @@ class Kind(enum.IntEnum):
     COMMAND = 4  # master -> robot, every cycle
     FEEDBACK = 5  # robot -> master, every cycle
     BYE = 6  # either way: the session ends, and why
+    BCOMMAND = 7  # master -> robot, every cycle: a bilateral architecture's forward packet
+    BFEEDBACK = 8  # robot -> master, every cycle: its backward packet
 
 
 class Architecture(enum.IntEnum):
-    """What the COMMAND and FEEDBACK payloads carry."""
+    """What the data datagrams carry: POSITION the single axis's COMMAND and FEEDBACK; the
+    bilateral architectures (:mod:`hil.bilateral`) BCOMMAND and BFEEDBACK, the slave's side
+    of the architecture running on the robot node."""
 
     POSITION = 1  # single axis: the master's force command, the robot's measurements
+    FOUR_CHANNEL = 2  # bilateral: the slave's law and passivity port on the robot node
+    POSITION_FORCE = 3
+    FORCE = 4
+
+
+#: the bilateral architectures by their config names
+BILATERAL_ARCHITECTURES = {"four_channel": Architecture.FOUR_CHANNEL,
+                           "position_force": Architecture.POSITION_FORCE,
+                           "force": Architecture.FORCE}
 
 
 #: command flags
@@ -54,9 +68,13 @@ FB_ENABLED = 1  # the drive is enabled
 FB_FRESH = 2  # this cycle's sample was fresh
 FB_ARMING = 4  # the robot applied its hold force (arming)
 
+#: the digest of the terms both nodes' laws must share (bilateral: :func:`terms_digest`)
+TERMS_SIZE = 16
 #: HELLO: architecture, sample time [s], master nonce, jitter [s], loss probability, seed,
-#: max one-way delay [s] of the forward impairment, watchdog [cycles], cycles of the run
-HELLO = struct.Struct(f"<Bd{NONCE_SIZE}sddQdIQ")
+#: max one-way delay [s] of the forward impairment, watchdog [cycles], cycles of the run,
+#: terms digest (zeros for POSITION)
+HELLO = struct.Struct(f"<Bd{NONCE_SIZE}sddQdIQ{TERMS_SIZE}s")
+NO_TERMS = bytes(TERMS_SIZE)
 #: WELCOME: robot nonce, the robot's watchdog [cycles]
 WELCOME = struct.Struct(f"<{NONCE_SIZE}sI")
 #: COMMAND (POSITION): force u [N], emulated forward delay for this packet [s], flags
@@ -65,9 +83,20 @@ COMMAND = struct.Struct("<ddI")
 #: f_ext true [N] (a simulated plant's; nan otherwise), emulated forward delay the echoed
 #: command had [s], status bits
 FEEDBACK = struct.Struct("<7dI")
+#: values of the bilateral packets (hil.bilateral FWD_WIDTH, BWD_WIDTH)
+BILATERAL_FWD = 11
+BILATERAL_BWD = 11
+#: BCOMMAND: the forward packet, emulated forward delay for this packet [s], flags
+BCOMMAND = struct.Struct(f"<{BILATERAL_FWD + 1}dI")
+#: BFEEDBACK: the backward packet, the slave's true environment force [N] (a simulated
+#: plant's; nan otherwise), emulated forward delay the echoed command had [s], status bits
+BFEEDBACK = struct.Struct(f"<{BILATERAL_BWD + 2}dI")
 
 PAYLOADS = {Kind.HELLO: HELLO, Kind.WELCOME: WELCOME, Kind.COMMAND: COMMAND,
-            Kind.FEEDBACK: FEEDBACK}
+            Kind.FEEDBACK: FEEDBACK, Kind.BCOMMAND: BCOMMAND, Kind.BFEEDBACK: BFEEDBACK}
+#: the data kinds of each architecture: (master -> robot, robot -> master)
+DATA_KINDS = {Architecture.POSITION: (Kind.COMMAND, Kind.FEEDBACK)}
+DATA_KINDS.update({a: (Kind.BCOMMAND, Kind.BFEEDBACK) for a in BILATERAL_ARCHITECTURES.values()})
 #: kinds whose payload is a UTF-8 reason
 TEXT_KINDS = (Kind.REFUSE, Kind.BYE)
 
@@ -129,6 +158,13 @@ def read_key_file(path: str) -> bytes:
     if len(key) < MIN_KEY:
         raise KeyError_(f"key file {path}: {len(key)} bytes, need at least {MIN_KEY}")
     return key
+
+
+def terms_digest(terms: dict) -> bytes:
+    """:data:`TERMS_SIZE` bytes that two nodes compare in the handshake: BLAKE2b of the
+    terms as canonical JSON (sorted keys; floats as Python writes them)."""
+    text = json.dumps(terms, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.blake2b(text.encode(), digest_size=TERMS_SIZE).digest()
 
 
 def new_nonce() -> bytes:

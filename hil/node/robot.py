@@ -82,12 +82,20 @@ class _Attached:
 
 
 class RobotNode:
-    """One robot node: ``cfg`` (its sample_time_s, drive, plant, robot, safety, realtime and
-    seed sections are used), listening on ``listen`` (``udp://HOST:PORT`` or
+    """One robot node of the single-axis architecture (``POSITION``; the bilateral slave's,
+    :class:`hil.node.bilateral_robot.BilateralRobotNode`, keeps all but the cycles): ``cfg``
+    (its sample_time_s, drive, plant, robot, safety, realtime and seed sections are used),
+    listening on ``listen`` (``udp://HOST:PORT`` or
     ``zenoh+tcp://HOST:PORT[/PREFIX]``: :mod:`hil.link.endpoints`), ``psk`` the
     pre-shared key (b"": loopback only). ``watchdog_cycles``: cycles without a fresh command
     before the drive is disabled (default ``safety.watchdog_cycles``). ``wait_s``: how long to
     wait for a master (None: until a signal)."""
+
+    #: the architecture this node serves and the terms digest a HELLO must carry
+    architecture = P.Architecture.POSITION
+    terms = P.NO_TERMS
+    #: robot.csv's columns
+    columns: tuple[str, ...] = ROBOT_COLUMNS
 
     def __init__(self, cfg: RunConfig, listen: str, psk: bytes = b"", *,
                  out_dir: str | Path | None = None, watchdog_cycles: int | None = None,
@@ -103,10 +111,7 @@ class RobotNode:
         self.handle_signals = handle_signals
         self.transport = robot_transport(listen, psk)
         self.drive = drive if drive is not None else open_drive(cfg)
-        r = cfg.robot
-        self.robot = RobotSide(self.ts, r.mass_kg, r.velocity_cutoff_rad_s, r.dob_cutoff_rad_s,
-                               r.dob, r.rfob.bias_force_N, r.rfob.bias_ripple_N,
-                               r.rfob.bias_ripple_period_m, r.rfob.viscous_Ns_per_m)
+        self.robot = self._robot_side()
         self.hold = arming_hold_force(cfg, cfg.realtime.arming_force)
         self.attached: _Attached | None = None
         self.refused = 0
@@ -114,9 +119,16 @@ class RobotNode:
         self._nonces: deque[bytes] = deque(maxlen=NONCES_KEPT)
         self.signal: int | None = None
         self.figures: dict = {}
-        self._rows = np.full((FLUSH_ROWS, len(ROBOT_COLUMNS)), np.nan)
+        self._rows = np.full((FLUSH_ROWS, len(self.columns)), np.nan)
         self._nrows = 0
         self._csv: TextIO | None = None
+
+    def _robot_side(self) -> RobotSide:
+        """The drive's DOB/RFOB (the drive file's ``robot`` section)."""
+        r = self.cfg.robot
+        return RobotSide(self.ts, r.mass_kg, r.velocity_cutoff_rad_s, r.dob_cutoff_rad_s,
+                         r.dob, r.rfob.bias_force_N, r.rfob.bias_ripple_N,
+                         r.rfob.bias_ripple_period_m, r.rfob.viscous_Ns_per_m)
 
     @property
     def address(self) -> str:
@@ -191,7 +203,8 @@ class RobotNode:
             arrival = self.transport.take_newest()
             self._control()
             a = self.attached
-            if arrival is not None and a is not None and arrival.datagram.kind == P.Kind.COMMAND:
+            if arrival is not None and a is not None and \
+                    arrival.datagram.kind == P.DATA_KINDS[self.architecture][0]:
                 a.active = True
                 log.info("master %s attached (session %016x)", a.peer, a.session)
                 self.first_command = arrival
@@ -226,11 +239,15 @@ class RobotNode:
                    f"node; one master at a time")
         elif arch not in tuple(P.Architecture):
             why = f"refused: architecture {arch} unknown (this node: {terms_text(self.ts)})"
-        elif arch != P.Architecture.POSITION:
-            why = f"refused: architecture {P.Architecture(arch).name.lower()} not served here"
+        elif arch != self.architecture:
+            why = (f"refused: architecture {P.Architecture(arch).name.lower()}, this robot node "
+                   f"serves {self.architecture.name.lower()}")
         elif not abs(ts - self.ts) <= SAMPLE_TIME_TOLERANCE * self.ts:
             why = (f"refused: sample time {ts * 1e3:g} ms, this robot node runs at "
                    f"{self.ts * 1e3:g} ms")
+        elif hello[9] != self.terms:
+            why = ("refused: the controller's terms differ from this robot node's (run both "
+                   "nodes with the same scenario's bilateral section)")
         else:
             why = _impairment_terms(hello)
         if why:
@@ -251,26 +268,82 @@ class RobotNode:
         t.send(P.Kind.WELCOME, (a.robot_nonce, self.watchdog), to=a.peer)
 
     # -- cycles ------------------------------------------------------------------------
+    def _start_cycles(self) -> None:
+        """The watchdog's state at the first authenticated command; robot.csv opened."""
+        self._last_cmd_k = 0
+        self._last_cmd_t = self.first_command.arrival_s
+        self._stale_max = 0
+        self._open_csv()
+
+    def _impairment(self, width: int) -> Impairment:
+        """The forward impairment the HELLO asked for, over ``width`` command fields."""
+        hello = self.attached.hello if self.attached is not None else ()
+        return Impairment(width, self.ts, hello[6], hello[3], hello[4],
+                          (hello[5] * 2 + 1) % (1 << 64))
+
+    def _take_commands(self, t: float, k: int, imp: Impairment, pending: list, kind: P.Kind,
+                       delay_at: int) -> np.ndarray | None:
+        """The newest authenticated command (``kind``) into the impairment layer at cycle
+        ``k`` (``t`` [s]), with the emulated delay its payload carries at ``delay_at``
+        (bounded by the HELLO's max delay); control datagrams handled; returns the newest
+        command the impairment has delivered by ``t`` (stamps then payload), or None."""
+        transport = self.transport
+        arrival = transport.take_newest()
+        self._control()
+        if arrival is not None:
+            pending.append(arrival)
+        max_delay = self.attached.hello[6] if self.attached is not None else 0.0
+        for arr in pending:
+            if arr.datagram.kind == kind:
+                self._last_cmd_k = k
+                self._last_cmd_t = max(self._last_cmd_t, arr.arrival_s)
+                pay = cast(tuple, arr.datagram.payload)
+                self._on_command(pay)
+                d = float(pay[delay_at])
+                delay = min(max(d, 0.0), max_delay) if math.isfinite(d) else 0.0
+                imp.push(t, delay, arr, pay)
+        pending.clear()
+        return imp.receive(t)
+
+    def _on_command(self, payload: tuple) -> None:
+        """Each authenticated command as it arrives, before the impairment layer delays it
+        (the bilateral node starts its stages on the first one after the arming)."""
+
+    def _command_age(self, k: int) -> tuple[float, str]:
+        """The newest command's age [s] from its arrival (the kernel's stamp), so that the
+        drive is disabled within the watchdog time and one period of the last command's
+        arrival; and the watchdog's stop reason once it is too old ("" before)."""
+        age = self.transport.clock() - self._last_cmd_t
+        self._stale_max = max(self._stale_max, k - self._last_cmd_k)
+        watchdog_s = self.watchdog * self.ts
+        if age < watchdog_s:
+            return age, ""
+        self.figures["watchdog"] = {"command_age_s": age, "last_command_cycle": self._last_cmd_k,
+                                    "tripped_cycle": k}
+        return age, (f"watchdog: no fresh authenticated command for {self.watchdog} cycles "
+                     f"({watchdog_s * 1e3:.0f} ms)")
+
+    def _ramp_scale(self, age: float) -> float:
+        """The force's share (1 down to 0) over the last ``ramp`` periods of the watchdog."""
+        return min(1.0, (self.watchdog * self.ts - age) / (self.ramp * self.ts))
+
+    def _end_cycles(self, k: int) -> None:
+        self.figures.setdefault("stale_command_cycles_max", self._stale_max)
+        self.figures["cycles"] = k
+        self._flush()
+
     def _cycles(self, clock: RealtimeClock) -> tuple[str, str, float]:
         """The cycles until the master's BYE, the watchdog, a safety stop or a signal:
         (outcome, reason, the last force [N])."""
-        a = self.attached
-        assert a is not None
         ts, s, robot, drive, transport = self.ts, self.cfg.safety, self.robot, self.drive, \
             self.transport
-        hello = a.hello
-        imp = Impairment(COMMAND_FIELDS, ts, hello[6], hello[3], hello[4],
-                         (hello[5] * 2 + 1) % (1 << 64))
+        imp = self._impairment(COMMAND_FIELDS)
         force_limit = s.force_limit_N
         u_d, applied_seq, flags = 0.0, -1, P.CMD_ARMING
         delivered_at, applied_emulated = math.nan, 0.0
-        last_cmd_k = 0
-        last_cmd_t = self.first_command.arrival_s
-        watchdog_s = self.watchdog * ts
         f = 0.0
         k = 0
-        stale_max = 0
-        self._open_csv()
+        self._start_cycles()
         pending = [self.first_command]
         clock.start()
         try:
@@ -297,39 +370,17 @@ class RobotNode:
                 transport.send(P.Kind.FEEDBACK, (
                     fb.position_m, robot.v, robot.f_ext_est, f, robot.f_dis, fb.contact_force_N,
                     applied_emulated, status), echo_seq=applied_seq, echo_held_s=held)
-                arrival = transport.take_newest()
-                self._control()
-                if arrival is not None:
-                    pending.append(arrival)
-                for arr in pending:
-                    if arr.datagram.kind == P.Kind.COMMAND:
-                        last_cmd_k = k
-                        last_cmd_t = max(last_cmd_t, arr.arrival_s)
-                        pay = cast(tuple, arr.datagram.payload)
-                        delay = min(max(float(pay[1]), 0.0), hello[6]) \
-                            if math.isfinite(pay[1]) else 0.0
-                        imp.push(t, delay, arr, pay)
-                pending = []
-                row = imp.receive(t)
+                row = self._take_commands(t, k, imp, pending, P.Kind.COMMAND, 1)
                 if row is not None:
                     u_d, flags = float(row[STAMPS]), int(row[STAMPS + 2])
                     applied_seq = int(row[0])
                     delivered_at = transport.clock()
                     applied_emulated = delivered_at - float(row[4])
-                # the command's age from its arrival (the kernel's stamp), so that the drive
-                # is disabled within the watchdog time and one period of the last command
-                age = transport.clock() - last_cmd_t
-                stale = age / ts
-                stale_max = max(stale_max, k - last_cmd_k)
-                if age >= watchdog_s:
+                age, stop = self._command_age(k)
+                if stop:
                     drive.command(0.0)
-                    self.figures["watchdog"] = {"command_age_s": age,
-                                                "last_command_cycle": last_cmd_k,
-                                                "tripped_cycle": k}
-                    return "safety_stop", (
-                        f"watchdog: no fresh authenticated command for {self.watchdog} cycles "
-                        f"({watchdog_s * 1e3:.0f} ms)"), 0.0
-                scale = min(1.0, (watchdog_s - age) / (self.ramp * ts))
+                    return "safety_stop", stop, 0.0
+                scale = self._ramp_scale(age)
                 if not armed:
                     f = self.hold(fb.position_m)
                     robot.f_prev = f
@@ -339,18 +390,16 @@ class RobotNode:
                     f *= scale
                     robot.f_prev = f  # the DOB sees the force applied
                 stop = self._safety(fb.position_m)
-                self._record(t, fb, f, u_d, applied_seq, stale)
+                self._record(t, fb, f, u_d, applied_seq, age / ts)
                 if stop:
                     drive.command(0.0)
                     return "safety_stop", stop, 0.0
                 drive.command(f)
         except _MasterBye as bye:
-            self.figures["stale_command_cycles_max"] = stale_max
+            self.figures["stale_command_cycles_max"] = self._stale_max
             return "completed", f"the master ended the session ({bye})", f
         finally:
-            self.figures.setdefault("stale_command_cycles_max", stale_max)
-            self.figures["cycles"] = k
-            self._flush()
+            self._end_cycles(k)
 
     def _safety(self, x: float) -> str:
         s = self.cfg.safety
@@ -411,7 +460,7 @@ class RobotNode:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self._csv = open(self.out_dir / "robot.csv", "w")  # noqa: SIM115 (closed in _flush)
-        self._csv.write(",".join(ROBOT_COLUMNS) + "\n")
+        self._csv.write(",".join(self.columns) + "\n")
 
     def _record(self, t, fb, f, u_d, applied_seq, stale) -> None:
         r = self._rows[self._nrows]

@@ -1,0 +1,255 @@
+"""The bilateral loop split over a real link: the master drive, the operator and the master's
+half of the law at the master node; the slave drive and the slave's half at the robot node
+(``hil robot BILATERAL.yaml``).
+
+First that the split is the loop in one process cut along its packets: the two halves
+(:class:`hil.bilateral._cycles.SplitStages`), stepped in lockstep through the same delay lines,
+give the in-process recording bit for bit. Then two processes over loopback UDP: bilateral5b
+ends as it does in one process; a master with other terms is refused in one line; a killed
+master leaves the slave drive disabled after the robot's watchdog.
+
+No timing asserts in the two-process tests (see tests/test_link_nodes.py).
+"""
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil import bilateral as bl
+from hil.bilateral._cycles import SplitStages
+from hil.bilateral_session import open_axes, run_bilateral
+from hil.link import protocol as P
+from hil.node.common import bilateral_terms, split_loop
+from hil.scenarios import scenario_dir
+
+HIL = str(Path(sys.executable).with_name("hil"))
+ROOT = Path(__file__).resolve().parents[1]
+TIMEOUT = 180
+#: the robot's watchdog in the tests not about it [cycles]: a busy machine stalls now and then
+WATCHDOG = "1000"
+
+#: the columns the master's half computes (the rest are the slave's, as received there)
+MASTER_COLUMNS = ("t", "x_h", "f_h", "x_m", "v_m", "x_s_rx", "x_s_pred", "f_hat_m",
+                  "f_hat_s_rx", "f_hat_s_pred", "u_m", "rtt_true", "rtt_est", "delay_used",
+                  "ke_hat")
+
+
+def test_packet_widths_are_the_loops():
+    assert P.BILATERAL_FWD == bl.FWD_WIDTH and P.BILATERAL_BWD == bl.BWD_WIDTH
+    assert P.BCOMMAND.size == 8 * (bl.FWD_WIDTH + 1) + 4
+    assert P.BFEEDBACK.size == 8 * (bl.BWD_WIDTH + 2) + 4
+
+
+def _split_lockstep(loaded: bl.LoadedBilateral):
+    """The two halves stepped in one process, in the in-process cycle's order, through the
+    master loop's delay lines (seeded as the in-process loop's): the master's recording and
+    the slave's (x_s, v_s, f_hat_s, u_s) per cycle."""
+    dm, ds = open_axes(loaded)
+    for d in (dm, ds):
+        d.open()
+        d.enable()
+    lm = split_loop(loaded, "master", dm)
+    ls = split_loop(loaded, "slave", ds)
+    master, slave = SplitStages(lm, "master"), SplitStages(ls, "slave")
+    fwd, bwd = lm.fwd, lm.bwd
+    est = lm.estimator
+    ts = loaded.cfg.sample_time_s
+    n = loaded.cfg.cycles
+    slave_rows = np.full((n, 4), np.nan)
+    try:
+        for k in range(n):
+            t = k * ts
+            fb_m, fb_s = dm.sample(), ds.sample()
+            pkt = np.array(fwd.out) if fwd.py_receive(t) else None
+            f_s = slave.slave_cycle(k, fb_s.position_m, pkt)
+            v_s, fh_s, u_s, _ = slave.slave_values()
+            slave_rows[k] = (fb_s.position_m, v_s, fh_s, u_s)
+            bwd.py_push(k, t, lm.d2[k], slave.bwd)
+            pkt = np.array(bwd.out) if bwd.py_receive(t) else None
+            uf, yf = master.master_receive(k, fb_m.position_m, pkt)
+            raw = np.nan
+            if est is not None:
+                lag = est.update(uf, yf)
+                raw = lag * ts if np.isfinite(lag) else np.nan
+            f_m, _ = master.master_control(raw, fb_s.contact_force_N)
+            fwd.py_push(k, t, lm.d1[k], master.fwd)
+            dm.command(f_m)
+            ds.command(f_s)
+    finally:
+        for d in (dm, ds):
+            d.disable()
+            d.close()
+    return lm.rec, slave_rows
+
+
+@pytest.mark.parametrize("name", [
+    "bilateral5b-self-correcting-sine",    # four-channel, the adaptive Smith, its safe start
+    "bilateral9b-wave-sine",               # the wave variables
+    "bilateral9d-tdpa-position-force",     # TDPA, position-force
+    "bilateral8-force-self-correcting",    # remote force control
+    "bilateral9h-smith-tdpa-sine",         # the Smith with the energy pool
+    "bilateral3-cdob-constant",            # the CDOB
+])
+def test_split_stages_reproduce_the_loop_in_one_process(name):
+    loaded = bl.load_bilateral(scenario_dir() / f"{name}.yaml", ["duration_s=3.0"])
+    ref = run_bilateral(loaded)
+    assert ref.outcome == "completed"
+    rec, slave = _split_lockstep(loaded)
+    col = bl.COL
+    for c in MASTER_COLUMNS:
+        np.testing.assert_array_equal(rec[:, col[c]], ref.rec[:, col[c]], err_msg=c)
+    for i, c in enumerate(("x_s", "v_s", "f_hat_s", "u_s")):
+        np.testing.assert_array_equal(slave[:, i], ref.rec[:, col[c]], err_msg=c)
+    # on the master's rows the slave is as received (what the master has of it)
+    np.testing.assert_array_equal(rec[:, col["x_s"]], ref.rec[:, col["x_s_rx"]])
+    assert np.isnan(rec[:, col["u_s"]]).all() and np.isnan(rec[:, col["x_m_rx"]]).all()
+
+
+def test_terms_digest_follows_the_controller_not_the_operator():
+    path = scenario_dir() / "bilateral5b-self-correcting-sine.yaml"
+    base = bilateral_terms(bl.load_bilateral(path))
+    assert len(base) == P.TERMS_SIZE and base != P.NO_TERMS
+    assert bilateral_terms(bl.load_bilateral(path, ["operator.hold.t_s=5.5"])) == base
+    assert bilateral_terms(bl.load_bilateral(path, ["bilateral.kp=100.0"])) != base
+    assert bilateral_terms(bl.load_bilateral(path, ["bilateral.compensation=smith"])) != base
+
+
+# --------------------------------------------------------------------------------------------
+# two processes over loopback UDP
+# --------------------------------------------------------------------------------------------
+
+SCENARIO = "bilateral5b-self-correcting-sine"
+
+
+def start_robot(out: Path, scenario: str = SCENARIO, *extra: str) -> tuple[subprocess.Popen, str]:
+    """A robot node of ``scenario``; returns it and the address it listens on."""
+    if "--watchdog-cycles" not in extra:
+        extra = (*extra, "--watchdog-cycles", WATCHDOG)
+    proc = subprocess.Popen([HIL, "robot", scenario, "--listen", "udp://127.0.0.1:0", "--out",
+                             str(out), "--wait", "120", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    m = re.search(r"listening on (udp://\S+)", line)
+    if m is None:
+        proc.kill()
+        _, err = proc.communicate(timeout=TIMEOUT)
+        raise AssertionError(f"robot node did not start: {line!r} {err}")
+    return proc, m.group(1)
+
+
+def master_drive_file(tmp_path: Path) -> Path:
+    """The scenario's drive file with a master-side feedback watchdog a busy machine's stalls
+    do not trip (the tests not about it)."""
+    import yaml
+
+    data = yaml.safe_load((ROOT / "configs" / "drives" / "direct-thesis-motor.yaml").read_text())
+    data["safety"]["watchdog_cycles"] = int(WATCHDOG)
+    p = tmp_path / "master-drive.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def master_cmd(tmp_path: Path, robot: str, out: Path, *extra: str) -> list[str]:
+    return [HIL, "run", SCENARIO, "--realtime", "--set", "link.transport=udp", "--set",
+            f"link.robot={robot}", "--set", f"drives.master={master_drive_file(tmp_path)}",
+            "--set", "realtime.arming_timeout_s=20", "--set", "realtime.arming_cycles=10",
+            "--out", str(out), "--no-plots", "--quiet", *extra]
+
+
+def finish(proc: subprocess.Popen) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=TIMEOUT)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return proc.returncode, out, err
+
+
+def test_bilateral5b_over_udp_ends_as_in_one_process(tmp_path):
+    loaded = bl.load_bilateral(scenario_dir() / f"{SCENARIO}.yaml")
+    ref = run_bilateral(loaded)
+    robot, addr = start_robot(tmp_path / "robot")
+    m = subprocess.run(master_cmd(tmp_path, addr, tmp_path / "master"), capture_output=True,
+                       text=True, timeout=TIMEOUT)
+    rc, out, err = finish(robot)
+    assert m.returncode == 0, m.stdout + m.stderr
+    assert rc == 0, out + err
+    run = json.loads((tmp_path / "master" / "run.json").read_text())
+    assert run["outcome"] == ref.outcome == "completed"
+    assert run["metrics"]["cycles"] == loaded.cfg.cycles
+    assert run["arming"]["passed"] and run["link"]["transport"]["forged"] == 0
+    assert run["link"]["link_rtt_samples"] > 0
+    rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
+    assert rj["outcome"] == "completed" and rj["slave_cycles"] > 0.9 * loaded.cfg.cycles
+    # the round trip the master measured (on its cycle clock, which does not skip a missed
+    # deadline) is the emulated one (0.2 + 0.05 sin t s) plus the link's: never below it by
+    # more than the master's missed deadlines
+    data = np.genfromtxt(tmp_path / "master" / "samples.csv", delimiter=",", names=True)
+    rtt = data["rtt_true"][np.isfinite(data["rtt_true"])]
+    missed = run["timing"]["missed_cycles"] * loaded.cfg.sample_time_s
+    assert rtt.size > 0.8 * loaded.cfg.cycles and rtt.min() >= 0.15 - missed - 1e-9
+    assert run["metrics"].get("controller_dissipated_J") is None  # no energy balance here
+    # the slave's own recording: its true contact with the wall
+    rows = np.genfromtxt(tmp_path / "robot" / "robot.csv", delimiter=",", names=True)
+    assert np.nanmax(np.abs(rows["f_env"])) > 1.0
+    assert np.isfinite(rows["u_s"]).sum() == rj["slave_cycles"]
+
+
+def test_a_master_with_other_gains_is_refused_in_one_line(tmp_path):
+    robot, addr = start_robot(tmp_path / "robot", SCENARIO, "--wait", "60")
+    try:
+        m = subprocess.run(master_cmd(tmp_path, addr, tmp_path / "master", "--set",
+                                      "bilateral.kp=100.0", "--set",
+                                      "link.handshake_timeout_s=30"),
+                           capture_output=True, text=True, timeout=TIMEOUT)
+    finally:
+        robot.send_signal(2)
+        finish(robot)
+    assert m.returncode == 1, m.stdout + m.stderr
+    assert "refused: the controller's terms differ" in m.stdout + m.stderr
+
+
+def test_a_single_axis_robot_refuses_a_bilateral_master(tmp_path):
+    robot, addr = start_robot(tmp_path / "robot", "thesis2-smith-right-delay", "--wait", "60")
+    try:
+        m = subprocess.run(master_cmd(tmp_path, addr, tmp_path / "master", "--set",
+                                      "link.handshake_timeout_s=30"),
+                           capture_output=True, text=True, timeout=TIMEOUT)
+    finally:
+        robot.send_signal(2)
+        finish(robot)
+    assert m.returncode == 1, m.stdout + m.stderr
+    assert "refused: architecture four_channel, this robot node serves position" in \
+        m.stdout + m.stderr
+
+
+def test_bilateral_master_killed_the_slave_is_disabled_after_the_watchdog(tmp_path):
+    robot, addr = start_robot(tmp_path / "robot", SCENARIO, "--watchdog-cycles", "200")
+    master = subprocess.Popen(master_cmd(tmp_path, addr, tmp_path / "master", "--set",
+                                         "duration_s=60"),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    csv = tmp_path / "master" / "samples.csv"
+    try:
+        t_end = time.monotonic() + 90
+        while time.monotonic() < t_end and master.poll() is None:
+            if csv.exists() and csv.read_text().count("\n") > 600:
+                break
+            time.sleep(0.1)
+        assert master.poll() is None, finish(master)
+    finally:
+        master.kill()
+        master.wait(timeout=TIMEOUT)
+    rc, out, err = finish(robot)
+    assert rc == 3, out + err
+    rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
+    assert rj["outcome"] == "safety_stop"
+    assert rj["stop_reason"].startswith("watchdog: no fresh authenticated command for 200 cycles")
+    assert rj["disabled_unix"] is not None

@@ -6,8 +6,10 @@ processes, both in real time, the scenario's delay emulated on top at each recei
 same scenario in one process, in real time and in lockstep. Printed: each run's outcome (the
 target: the split ends as the one-process run does), the metrics the bilateral runs report
 (run.json ``metrics``; position and force tracking on recorded truth where one process has it,
-on the slave as received at the master over the split: see docs/link-protocol.md §11), and
-the split's ratios against one process in real time. No metric here is tuned: the scenarios
+on the slave as received at the master over the split: see docs/link-protocol.md §11, so the
+split's position error (x_m against x_s at one time) and its force-control error (the contact
+force against the reference) carry the backward delay; position and force *tracking* take
+the best shift and do not), and the split's ratios against one process in real time. No metric here is tuned: the scenarios
 run as committed.
 
     python bench/link_bilateral.py [--repeats 1] [--scenarios bilateral5b-self-correcting-sine ...]
@@ -28,7 +30,8 @@ from _common import ROOT, load_line, table, verdict
 HIL = str(Path(sys.executable).with_name("hil"))
 SCENARIOS = ("bilateral5b-self-correcting-sine", "bilateral9b-wave-sine",
              "bilateral9d-tdpa-position-force", "bilateral8-force-self-correcting")
-METRICS = (("position_error_rms_m", 1e3, "mm"), ("force_tracking_rel_rms", 1.0, ""),
+METRICS = (("position_error_rms_m", 1e3, "mm"), ("position_tracking_rms_m", 1e3, "mm"),
+           ("force_tracking_rel_rms", 1.0, ""),
            ("max_penetration_m", 1e3, "mm"), ("rtt_est_rmse_s", 1e3, "ms"),
            ("contact_force_error_rel", 1.0, ""))
 

@@ -9,8 +9,8 @@ target: the split ends as the one-process run does), the metrics the bilateral r
 on the slave as received at the master over the split: see docs/link-protocol.md §11, so the
 split's position error (x_m against x_s at one time) and its force-control error (the contact
 force against the reference) carry the backward delay; position and force *tracking* take
-the best shift and do not), and the split's ratios against one process in real time. No metric here is tuned: the scenarios
-run as committed.
+the best shift and do not), and the split's ratios against one process in real time. No
+metric here is tuned: the scenarios run as committed.
 
     python bench/link_bilateral.py [--repeats 1] [--scenarios bilateral5b-self-correcting-sine ...]
 """

@@ -13,7 +13,6 @@ No timing asserts in the two-process tests (see tests/test_link_nodes.py).
 from __future__ import annotations
 
 import json
-import re
 import subprocess
 import sys
 import time
@@ -29,11 +28,11 @@ from hil.link import protocol as P
 from hil.node.common import bilateral_terms, split_loop
 from hil.scenarios import scenario_dir
 
+sys.path.insert(0, str(Path(__file__).parent))
+from test_link_nodes import TIMEOUT, WATCHDOG, finish, start_robot
+
 HIL = str(Path(sys.executable).with_name("hil"))
 ROOT = Path(__file__).resolve().parents[1]
-TIMEOUT = 180
-#: the robot's watchdog in the tests not about it [cycles]: a busy machine stalls now and then
-WATCHDOG = "1000"
 
 #: the columns the master's half computes (the rest are the slave's, as received there)
 MASTER_COLUMNS = ("t", "x_h", "f_h", "x_m", "v_m", "x_s_rx", "x_s_pred", "f_hat_m",
@@ -128,23 +127,6 @@ def test_terms_digest_follows_the_controller_not_the_operator():
 SCENARIO = "bilateral5b-self-correcting-sine"
 
 
-def start_robot(out: Path, scenario: str = SCENARIO, *extra: str) -> tuple[subprocess.Popen, str]:
-    """A robot node of ``scenario``; returns it and the address it listens on."""
-    if "--watchdog-cycles" not in extra:
-        extra = (*extra, "--watchdog-cycles", WATCHDOG)
-    proc = subprocess.Popen([HIL, "robot", scenario, "--listen", "udp://127.0.0.1:0", "--out",
-                             str(out), "--wait", "120", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    m = re.search(r"listening on (udp://\S+)", line)
-    if m is None:
-        proc.kill()
-        _, err = proc.communicate(timeout=TIMEOUT)
-        raise AssertionError(f"robot node did not start: {line!r} {err}")
-    return proc, m.group(1)
-
-
 def master_drive_file(tmp_path: Path) -> Path:
     """The scenario's drive file with a master-side feedback watchdog a busy machine's stalls
     do not trip (the tests not about it)."""
@@ -164,19 +146,10 @@ def master_cmd(tmp_path: Path, robot: str, out: Path, *extra: str) -> list[str]:
             "--out", str(out), "--no-plots", "--quiet", *extra]
 
 
-def finish(proc: subprocess.Popen) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=TIMEOUT)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-    return proc.returncode, out, err
-
-
 def test_bilateral5b_over_udp_ends_as_in_one_process(tmp_path):
     loaded = bl.load_bilateral(scenario_dir() / f"{SCENARIO}.yaml")
     ref = run_bilateral(loaded)
-    robot, addr = start_robot(tmp_path / "robot")
+    robot, addr = start_robot(tmp_path / "robot", scenario=SCENARIO)
     m = subprocess.run(master_cmd(tmp_path, addr, tmp_path / "master"), capture_output=True,
                        text=True, timeout=TIMEOUT)
     rc, out, err = finish(robot)
@@ -203,36 +176,27 @@ def test_bilateral5b_over_udp_ends_as_in_one_process(tmp_path):
     assert np.isfinite(rows["u_s"]).sum() == rj["slave_cycles"]
 
 
-def test_a_master_with_other_gains_is_refused_in_one_line(tmp_path):
-    robot, addr = start_robot(tmp_path / "robot", SCENARIO, "--wait", "60")
+@pytest.mark.parametrize("robot_scenario, sets, why", [
+    (SCENARIO, ("bilateral.kp=100.0",), "refused: the controller's terms differ"),
+    ("thesis2-smith-right-delay", (),
+     "refused: architecture four_channel, this robot node serves position"),
+], ids=["other-gains", "single-axis-robot"])
+def test_a_master_the_robot_node_cannot_serve_is_refused_in_one_line(tmp_path, robot_scenario,
+                                                                     sets, why):
+    robot, addr = start_robot(tmp_path / "robot", "--wait", "60", scenario=robot_scenario)
     try:
-        m = subprocess.run(master_cmd(tmp_path, addr, tmp_path / "master", "--set",
-                                      "bilateral.kp=100.0", "--set",
-                                      "link.handshake_timeout_s=30"),
+        extra = [a for kv in (*sets, "link.handshake_timeout_s=30") for a in ("--set", kv)]
+        m = subprocess.run(master_cmd(tmp_path, addr, tmp_path / "master", *extra),
                            capture_output=True, text=True, timeout=TIMEOUT)
     finally:
         robot.send_signal(2)
         finish(robot)
     assert m.returncode == 1, m.stdout + m.stderr
-    assert "refused: the controller's terms differ" in m.stdout + m.stderr
-
-
-def test_a_single_axis_robot_refuses_a_bilateral_master(tmp_path):
-    robot, addr = start_robot(tmp_path / "robot", "thesis2-smith-right-delay", "--wait", "60")
-    try:
-        m = subprocess.run(master_cmd(tmp_path, addr, tmp_path / "master", "--set",
-                                      "link.handshake_timeout_s=30"),
-                           capture_output=True, text=True, timeout=TIMEOUT)
-    finally:
-        robot.send_signal(2)
-        finish(robot)
-    assert m.returncode == 1, m.stdout + m.stderr
-    assert "refused: architecture four_channel, this robot node serves position" in \
-        m.stdout + m.stderr
+    assert why in m.stdout + m.stderr
 
 
 def test_bilateral_master_killed_the_slave_is_disabled_after_the_watchdog(tmp_path):
-    robot, addr = start_robot(tmp_path / "robot", SCENARIO, "--watchdog-cycles", "200")
+    robot, addr = start_robot(tmp_path / "robot", "--watchdog-cycles", "200", scenario=SCENARIO)
     master = subprocess.Popen(master_cmd(tmp_path, addr, tmp_path / "master", "--set",
                                          "duration_s=60"),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -33,11 +33,12 @@ WATCHDOG = "1000"
 
 
 def start_robot(out: Path, *extra: str, listen: str = "udp://127.0.0.1:0",
-                prefix: tuple[str, ...] = ()) -> tuple[subprocess.Popen, str]:
-    """A robot node; returns it and the address it listens on."""
+                prefix: tuple[str, ...] = (), scenario: str = SCENARIO
+                ) -> tuple[subprocess.Popen, str]:
+    """A robot node of ``scenario``; returns it and the address it listens on."""
     if "--watchdog-cycles" not in extra:
         extra = (*extra, "--watchdog-cycles", WATCHDOG)
-    proc = subprocess.Popen([*prefix, HIL, "robot", SCENARIO, "--listen", listen, "--out",
+    proc = subprocess.Popen([*prefix, HIL, "robot", scenario, "--listen", listen, "--out",
                              str(out), "--wait", "90", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None

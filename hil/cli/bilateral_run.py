@@ -122,7 +122,7 @@ def maybe_run(args) -> int | None:
     if loaded is None:
         return None
     from hil.bilateral_session import open_axes, plot_bilateral, run_bilateral
-    from hil.cli.run import default_out, prepare_out, start_live
+    from hil.cli.run import default_out, prepare_out, print_link, start_live
 
     logs = can_logs(loaded, args.can_log) if getattr(args, "can_log", None) else {}
     out = Path(args.out) if args.out else default_out(loaded.name)
@@ -169,13 +169,7 @@ def maybe_run(args) -> int | None:
         print(f"  arming: {arming['cycles']} cycles, both exchanges median "
               f"{arming['exchange_median_s'] * 1e6:.0f} us, p99 "
               f"{arming['exchange_p99_s'] * 1e6:.0f} us")
-    link = res.summary.get("link", {})
-    if link.get("link_rtt_median_s") is not None:
-        tr = link["transport"]
-        print(f"  link: round trip median {link['link_rtt_median_s'] * 1e6:.0f} us, p99 "
-              f"{link['link_rtt_p99_s'] * 1e6:.0f} us (echo, real part); delivered "
-              f"{tr['delivered']}, superseded {tr['superseded']}, reordered {tr['reordered']}, "
-              f"late {tr['late']}, forged {tr['forged']}")
+    print_link(res.summary)
     t = res.summary["timing"]
     if loaded.cfg.clock == "realtime" and t.get("lateness_p99_s") is not None:
         print(f"  lateness median {t['lateness_median_s'] * 1e6:.0f} us, p99 "

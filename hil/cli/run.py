@@ -170,14 +170,19 @@ def run_master(cfg, args, out: Path) -> int:
         raise BadInput(str(exc)) from None
     result = session.run()
     report(cfg, result, out)
-    link = result.summary.get("link", {})
+    print_link(result.summary)
+    return session_exit("run", result.outcome, result.stop_reason, result.exit_code)
+
+
+def print_link(summary: dict) -> None:
+    """The link line of a split run's report (run.json ``link``), when it measured one."""
+    link = summary.get("link", {})
     if link.get("link_rtt_median_s") is not None:
         tr = link["transport"]
         print(f"  link: round trip median {link['link_rtt_median_s'] * 1e6:.0f} us, p99 "
               f"{link['link_rtt_p99_s'] * 1e6:.0f} us (echo, real part); delivered "
               f"{tr['delivered']}, superseded {tr['superseded']}, reordered {tr['reordered']}, "
               f"late {tr['late']}, forged {tr['forged']}")
-    return session_exit("run", result.outcome, result.stop_reason, result.exit_code)
 
 
 def start_live(args, name: str):

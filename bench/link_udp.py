@@ -155,7 +155,13 @@ def main(argv=None) -> int:
         one_rt = one_process(tmp, t7, True, rt_m)["estimator"]["rtt_est_rmse_s"]
         one_ls = one_process(tmp, t7, False, [])["estimator"]["rtt_est_rmse_s"]
         for label, ref in (("real time", one_rt), ("lockstep", one_ls)):
-            ratio = rmse_split / ref if ref else float("nan")
+            if rmse_split is None or not ref:
+                # a run that ended before its estimator had a figure: reported, not a ratio
+                rows.append([f"thesis7 estimate RMSE split / one process ({label})",
+                             f"{rmse_split} / {ref} (a run without an estimate)", "<= 1.3x",
+                             verdict(False)])
+                continue
+            ratio = rmse_split / ref
             rows.append([f"thesis7 estimate RMSE split / one process ({label})",
                          f"{rmse_split * 1e3:.2f} / {ref * 1e3:.2f} ms = {ratio:.2f}x",
                          "<= 1.3x", verdict(ratio <= 1.3)])

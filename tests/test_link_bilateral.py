@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +28,7 @@ from hil.node.common import bilateral_terms, split_loop
 from hil.scenarios import scenario_dir
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_link_nodes import TIMEOUT, WATCHDOG, finish, start_robot
+from test_link_nodes import TIMEOUT, WATCHDOG, finish, start_robot, wait_rows
 
 HIL = str(Path(sys.executable).with_name("hil"))
 ROOT = Path(__file__).resolve().parents[1]
@@ -202,12 +201,7 @@ def test_bilateral_master_killed_the_slave_is_disabled_after_the_watchdog(tmp_pa
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     csv = tmp_path / "master" / "samples.csv"
     try:
-        t_end = time.monotonic() + 90
-        while time.monotonic() < t_end and master.poll() is None:
-            if csv.exists() and csv.read_text().count("\n") > 600:
-                break
-            time.sleep(0.1)
-        assert master.poll() is None, finish(master)
+        wait_rows(csv, master, robot, rows=600, timeout_s=90)
     finally:
         master.kill()
         master.wait(timeout=TIMEOUT)

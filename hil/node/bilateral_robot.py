@@ -84,13 +84,7 @@ class BilateralRobotNode(RobotNode):
         clock.start()
         try:
             while True:
-                self._check_signal()
-                missed = clock.wait()
-                if missed:
-                    drive.skip(missed)
-                    if k0 >= 0:
-                        robot.gap += missed
-                k = clock.cycle
+                k = self._next_cycle(clock, k0 >= 0)
                 t = k * ts
                 fb = drive.sample()
                 row = self._take_commands(t, k, imp, pending, P.Kind.BCOMMAND, FWD)

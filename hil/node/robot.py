@@ -327,6 +327,17 @@ class RobotNode:
         """The force's share (1 down to 0) over the last ``ramp`` periods of the watchdog."""
         return min(1.0, (self.watchdog * self.ts - age) / (self.ramp * self.ts))
 
+    def _next_cycle(self, clock: RealtimeClock, observing: bool) -> int:
+        """A signal checked, the next deadline waited for; deadlines missed are told to the
+        drive and, while the observers run, to the DOB's velocity filter. The cycle index."""
+        self._check_signal()
+        missed = clock.wait()
+        if missed:
+            self.drive.skip(missed)
+            if observing:
+                self.robot.gap += missed
+        return clock.cycle
+
     def _end_cycles(self, k: int) -> None:
         self.figures.setdefault("stale_command_cycles_max", self._stale_max)
         self.figures["cycles"] = k
@@ -348,15 +359,9 @@ class RobotNode:
         clock.start()
         try:
             while True:
-                self._check_signal()
                 # the observers run once the arming is over (they start as in one process)
                 armed = not (flags & P.CMD_ARMING)
-                missed = clock.wait()
-                if missed:
-                    drive.skip(missed)
-                    if armed:
-                        robot.gap += missed
-                k = clock.cycle
+                k = self._next_cycle(clock, armed)
                 t = k * ts
                 fb = drive.sample()
                 if fb.fresh and armed:

@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 INSTALLED := $(VENV)/.installed
-PYX := $(wildcard hil/*.pyx drivers/*.pyx estimator_cy/*.pyx virtual_servo/*.pyx)
+PYX := $(wildcard hil/*.pyx hil/*/*.pyx drivers/*.pyx estimator_cy/*.pyx virtual_servo/*.pyx)
 BUILT := $(VENV)/.built
 DEMO_OUT ?= runs/demo
 DEMO_SCENARIO ?= thesis7-self-correcting-sine
@@ -21,7 +21,7 @@ $(INSTALLED): $(BIN)/python pyproject.toml setup.py
 	touch $@ $(BUILT)
 
 # Rebuild the compiled kernels in place whenever a .pyx/.pxd/.h changes.
-$(BUILT): $(INSTALLED) $(PYX) $(wildcard */*.pxd) $(wildcard */*.h)
+$(BUILT): $(INSTALLED) $(PYX) $(wildcard */*.pxd */*/*.pxd) $(wildcard */*.h */*/*.h)
 	$(BIN)/python setup.py --quiet build_ext --inplace
 	touch $@
 

@@ -17,46 +17,20 @@ metric here is tuned: the scenarios run as committed.
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
-from link_udp import robot
+from link_udp import one_process, split
 
-from _common import ROOT, load_line, table, verdict
+from _common import load_line, table, verdict
 
-HIL = str(Path(sys.executable).with_name("hil"))
 SCENARIOS = ("bilateral5b-self-correcting-sine", "bilateral9b-wave-sine",
              "bilateral9d-tdpa-position-force", "bilateral8-force-self-correcting")
 METRICS = (("position_error_rms_m", 1e3, "mm"), ("position_tracking_rms_m", 1e3, "mm"),
            ("force_tracking_rel_rms", 1.0, ""),
            ("max_penetration_m", 1e3, "mm"), ("rtt_est_rmse_s", 1e3, "ms"),
            ("contact_force_error_rel", 1.0, ""))
-
-
-def split(tmp: Path, name: str, scenario: str) -> tuple[dict, dict]:
-    rp, addr = robot(tmp / f"{name}-robot", scenario, "--watchdog-cycles", "200")
-    m = subprocess.run([HIL, "run", scenario, "--realtime", "--out", str(tmp / f"{name}-master"),
-                        "--force", "--no-plots", "--quiet", "--set", "link.transport=udp",
-                        "--set", f"link.robot={addr}", "--set", "realtime.arming_timeout_s=20"],
-                       capture_output=True, text=True, cwd=ROOT)
-    rp.communicate(timeout=120)
-    if m.returncode not in (0, 3):
-        print(m.stdout, m.stderr)
-    run = json.loads((tmp / f"{name}-master" / "run.json").read_text())
-    rj = json.loads((tmp / f"{name}-robot" / "robot.json").read_text())
-    return run, rj
-
-
-def one_process(tmp: Path, name: str, scenario: str, realtime: bool) -> dict:
-    out = tmp / f"{name}-{'rt' if realtime else 'ls'}"
-    cmd = [HIL, "run", scenario, "--out", str(out), "--force", "--no-plots", "--quiet"]
-    if realtime:
-        cmd.append("--realtime")
-    subprocess.run(cmd, capture_output=True, cwd=ROOT)
-    return json.loads((out / "run.json").read_text())
 
 
 def fmt(run: dict, key: str, scale: float, unit: str) -> str:
@@ -76,9 +50,10 @@ def main(argv=None) -> int:
         for scenario in args.scenarios:
             for r in range(args.repeats):
                 name = f"{scenario}-{r}"
-                run, rj = split(tmp, name, scenario)
-                rt = one_process(tmp, name, scenario, True)
-                ls = one_process(tmp, name, scenario, False)
+                run, rj = split(tmp, name, scenario, [], [],
+                                robot_args=("--watchdog-cycles", "200"))
+                rt = one_process(tmp, scenario, True, [])
+                ls = one_process(tmp, scenario, False, [])
                 same = run["outcome"] == rt["outcome"] == ls["outcome"]
                 rows.append([f"{scenario} #{r + 1}: outcome split / one rt / one lockstep",
                              f"{run['outcome']} / {rt['outcome']} / {ls['outcome']}",

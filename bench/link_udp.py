@@ -59,10 +59,12 @@ def master(addr: str, out: Path, scenario: str, *sets: str) -> list[str]:
     return cmd
 
 
-def split(tmp: Path, name: str, scenario: str, sets: list[str],
-          robot_sets: list[str], listen: str = "udp://127.0.0.1:0") -> tuple[dict, dict]:
+def split(tmp: Path, name: str, scenario: str, sets: list[str], robot_sets: list[str],
+          listen: str = "udp://127.0.0.1:0", robot_args: tuple[str, ...] = ()) -> tuple[dict, dict]:
+    """The robot node (``robot_sets`` as ``--set``, then ``robot_args``) and the master
+    (``sets``) as two processes; returns the master's run.json and the robot's robot.json."""
     r_args = [a for s in robot_sets for a in ("--set", s)]
-    rp, addr = robot(tmp / f"{name}-robot", scenario, *r_args, listen=listen)
+    rp, addr = robot(tmp / f"{name}-robot", scenario, *r_args, *robot_args, listen=listen)
     m = subprocess.run(master(addr, tmp / f"{name}-master", scenario, *sets),
                        capture_output=True, text=True, cwd=ROOT)
     rp.communicate(timeout=120)

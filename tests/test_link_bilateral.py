@@ -28,7 +28,7 @@ from hil.node.common import bilateral_terms, split_loop
 from hil.scenarios import scenario_dir
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_link_nodes import TIMEOUT, WATCHDOG, finish, start_robot, wait_rows
+from test_link_nodes import TIMEOUT, WATCHDOG, finish, kill_master_then_watchdog, start_robot
 
 HIL = str(Path(sys.executable).with_name("hil"))
 ROOT = Path(__file__).resolve().parents[1]
@@ -196,18 +196,7 @@ def test_a_master_the_robot_node_cannot_serve_is_refused_in_one_line(tmp_path, r
 
 def test_bilateral_master_killed_the_slave_is_disabled_after_the_watchdog(tmp_path):
     robot, addr = start_robot(tmp_path / "robot", "--watchdog-cycles", "200", scenario=SCENARIO)
-    master = subprocess.Popen(master_cmd(tmp_path, addr, tmp_path / "master", "--set",
-                                         "duration_s=60"),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    csv = tmp_path / "master" / "samples.csv"
-    try:
-        wait_rows(csv, master, robot, rows=600, timeout_s=90)
-    finally:
-        master.kill()
-        master.wait(timeout=TIMEOUT)
-    rc, out, err = finish(robot)
-    assert rc == 3, out + err
-    rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
-    assert rj["outcome"] == "safety_stop"
-    assert rj["stop_reason"].startswith("watchdog: no fresh authenticated command for 200 cycles")
+    rj = kill_master_then_watchdog(
+        robot, master_cmd(tmp_path, addr, tmp_path / "master", "--set", "duration_s=60"),
+        tmp_path / "master", tmp_path / "robot", rows=600)
     assert rj["disabled_unix"] is not None

@@ -113,20 +113,28 @@ def test_split_run_completes_and_records_the_link(tmp_path):
     assert seq.size > 0 and np.all(np.diff(seq) >= 0)  # delivery never goes back
 
 
-def test_master_killed_the_robot_disables_after_its_watchdog(tmp_path):
-    robot, addr = start_robot(tmp_path / "robot", "--watchdog-cycles", "200")
-    master = subprocess.Popen(master_cmd(addr, tmp_path / "master", 60),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def kill_master_then_watchdog(robot: subprocess.Popen, cmd: list[str], master_out: Path,
+                              robot_out: Path, rows: int = 1) -> dict:
+    """Start the master ``cmd``, SIGKILL it once its recording holds ``rows`` rows, and
+    return the robot's robot.json after it stopped on its 200-cycle watchdog (exit 3)."""
+    master = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        wait_rows(tmp_path / "master" / "samples.csv", master, robot)
+        wait_rows(master_out / "samples.csv", master, robot, rows=rows, timeout_s=90)
     finally:
         master.kill()
         master.wait(timeout=TIMEOUT)
     rc, out, err = finish(robot)
     assert rc == 3, out + err
-    rj = json.loads((tmp_path / "robot" / "robot.json").read_text())
+    rj = json.loads((robot_out / "robot.json").read_text())
     assert rj["outcome"] == "safety_stop"
     assert rj["stop_reason"].startswith("watchdog: no fresh authenticated command for 200 cycles")
+    return rj
+
+
+def test_master_killed_the_robot_disables_after_its_watchdog(tmp_path):
+    robot, addr = start_robot(tmp_path / "robot", "--watchdog-cycles", "200")
+    rj = kill_master_then_watchdog(robot, master_cmd(addr, tmp_path / "master", 60),
+                                   tmp_path / "master", tmp_path / "robot")
     w = rj["watchdog"]
     assert w["command_age_s"] >= 200 * rj["sample_time_s"]
     assert w["tripped_cycle"] > w["last_command_cycle"]

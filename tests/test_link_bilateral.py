@@ -45,6 +45,20 @@ def test_packet_widths_are_the_loops():
     assert P.BFEEDBACK.size == 8 * (bl.BWD_WIDTH + 2) + 4
 
 
+
+def test_split_stages_refuse_a_packet_of_another_width():
+    loaded = bl.load_bilateral(scenario_dir() / "bilateral5b-self-correcting-sine.yaml",
+                               ["duration_s=3.0"])
+    dm, ds = open_axes(loaded)
+    master = SplitStages(split_loop(loaded, "master", dm), "master")
+    slave = SplitStages(split_loop(loaded, "slave", ds), "slave")
+    with pytest.raises(ValueError, match=f"forward packet of 3 values: {bl.FWD_WIDTH} expected"):
+        slave.slave_cycle(0, 0.0, [0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match=f"backward packet of 0 values: {bl.BWD_WIDTH} expected"):
+        master.master_receive(0, 0.0, [])
+    with pytest.raises(ValueError, match="side 'robot': master or slave"):
+        SplitStages(split_loop(loaded, "slave", ds), "robot")
+
 def _split_lockstep(loaded: bl.LoadedBilateral):
     """The two halves stepped in one process, in the in-process cycle's order, through the
     master loop's delay lines (seeded as the in-process loop's): the master's recording and

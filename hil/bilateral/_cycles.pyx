@@ -872,6 +872,14 @@ def run_cycles(loop, should_stop):
     return outcome, reason, cv.k
 
 
+cdef double[::1] _packet(object pkt, Py_ssize_t n, str what):
+    """``pkt`` as the contiguous float64 array of a ``what`` packet of ``n`` values."""
+    cdef double[::1] p = np.ascontiguousarray(pkt, dtype=float)
+    if p.shape[0] != n:
+        raise ValueError(f"a {what} packet of {p.shape[0]} values: {n} expected")
+    return p
+
+
 cdef class SplitStages:
     """One node's half of the bilateral cycle, for a loop split over a real link
     (:mod:`hil.node.bilateral`): the same stages, in the same order, as :func:`run_cycles`
@@ -932,9 +940,7 @@ cdef class SplitStages:
         self.cv.x_s = x_s
         self.core._measure_slave(&self.cv)
         if pkt is not None:
-            p = np.ascontiguousarray(pkt, dtype=float)
-            if p.shape[0] != FWD_N:
-                raise ValueError(f"a forward packet of {p.shape[0]} values: {FWD_N} expected")
+            p = _packet(pkt, FWD_N, "forward")
             self.core._slave_rx(&p[0])
         self.core._slave(&self.cv)
         self.core._actuate_slave(&self.cv)
@@ -953,9 +959,7 @@ cdef class SplitStages:
         self.cv.x_m = x_m
         self.core._measure_master(&self.cv)
         if pkt is not None:
-            p = np.ascontiguousarray(pkt, dtype=float)
-            if p.shape[0] != BWD_N:
-                raise ValueError(f"a backward packet of {p.shape[0]} values: {BWD_N} expected")
+            p = _packet(pkt, BWD_N, "backward")
             self.core._master_rx(&p[0], self.cv.t)
         self.core._echo_signals(&self.cv)
         return self.cv.uf, self.cv.yf

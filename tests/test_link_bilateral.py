@@ -25,6 +25,7 @@ from hil.bilateral._cycles import SplitStages
 from hil.bilateral_session import open_axes, run_bilateral
 from hil.link import protocol as P
 from hil.node.common import bilateral_terms, split_loop
+from hil.node.join import FROM_ROBOT, JoinError, join_rows, wall_slots
 from hil.scenarios import scenario_dir
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -74,7 +75,7 @@ def _split_lockstep(loaded: bl.LoadedBilateral):
     est = lm.estimator
     ts = loaded.cfg.sample_time_s
     n = loaded.cfg.cycles
-    slave_rows = np.full((n, 4), np.nan)
+    slave_rows = np.full((n, 5), np.nan)
     try:
         for k in range(n):
             t = k * ts
@@ -82,7 +83,7 @@ def _split_lockstep(loaded: bl.LoadedBilateral):
             pkt = np.array(fwd.out) if fwd.py_receive(t) else None
             f_s = slave.slave_cycle(k, fb_s.position_m, pkt)
             v_s, fh_s, u_s, _ = slave.slave_values()
-            slave_rows[k] = (fb_s.position_m, v_s, fh_s, u_s)
+            slave_rows[k] = (fb_s.position_m, v_s, fh_s, u_s, fb_s.contact_force_N)
             bwd.py_push(k, t, lm.d2[k], slave.bwd)
             pkt = np.array(bwd.out) if bwd.py_receive(t) else None
             uf, yf = master.master_receive(k, fb_m.position_m, pkt)
@@ -123,6 +124,54 @@ def test_split_stages_reproduce_the_loop_in_one_process(name):
     np.testing.assert_array_equal(rec[:, col["x_s"]], ref.rec[:, col["x_s_rx"]])
     assert np.isnan(rec[:, col["u_s"]]).all() and np.isnan(rec[:, col["x_m_rx"]]).all()
 
+
+@pytest.mark.parametrize("name", ["bilateral5b-self-correcting-sine",
+                                  "bilateral8-force-self-correcting"])
+def test_joined_split_recording_is_the_one_process_recording(name):
+    """hil join's defining property: the master's recording with the slave's own values put
+    in at their slave cycles is the one-process recording, and its metrics are the
+    one-process run's (on truth), bit for bit."""
+    loaded = bl.load_bilateral(scenario_dir() / f"{name}.yaml", ["duration_s=3.0"])
+    ref = run_bilateral(loaded)
+    rec, slave = _split_lockstep(loaded)
+    robot = {c: slave[:, i] for i, c in enumerate(("x_s", "v_s", "f_hat_s", "u_s", "f_env"))}
+    robot["slave_cycle"] = np.arange(len(rec), dtype=float)
+    joined = join_rows(loaded, rec, robot)
+    assert joined.matched == len(rec) and joined.unmatched == 0
+    col = bl.COL
+    for c in (*FROM_ROBOT, "penetration"):
+        np.testing.assert_array_equal(joined.rec[:, col[c]], ref.rec[:, col[c]], err_msg=c)
+    assert joined.metrics.keys() <= ref.summary["metrics"].keys()
+    for key, v in joined.metrics.items():
+        assert v == ref.summary["metrics"][key], key
+    # the robot's rows from cycle 100 on (an arming that ended late): the first 100 empty
+    late = {c: v[100:] for c, v in robot.items()}
+    part = join_rows(loaded, rec, late)
+    assert part.matched == len(rec) - 100
+    assert np.isnan(part.rec[:100, col["x_s"]]).all()
+    np.testing.assert_array_equal(part.rec[100:, col["x_s"]], ref.rec[100:, col["x_s"]])
+
+
+def test_wall_slots_put_each_master_cycle_after_the_deadlines_it_missed():
+    np.testing.assert_array_equal(wall_slots(6, None), np.arange(6))
+    np.testing.assert_array_equal(wall_slots(6, np.array([[2, 1], [4, 3]])), [0, 1, 3, 4, 8, 9])
+
+
+def test_join_leaves_missed_cycles_empty_and_refuses_cycles_out_of_order():
+    loaded = bl.load_bilateral(scenario_dir() / "bilateral5b-self-correcting-sine.yaml",
+                               ["duration_s=3.0"])
+    rec = np.zeros((10, len(bl.COLUMNS)))
+    robot = {c: np.zeros(4) for c in FROM_ROBOT}
+    robot["slave_cycle"] = np.array([-1.0, 0.0, 2.0, 3.0])  # cycle 1 missed: left empty
+    gap = join_rows(loaded, rec, robot)
+    assert gap.matched == 3 and np.isnan(gap.rec[1, bl.COL["x_s"]])
+    assert (gap.rec[[0, 2, 3], bl.COL["x_s"]] == 0.0).all()
+    robot["slave_cycle"] = np.array([-1.0, 0.0, 2.0, 1.0])
+    with pytest.raises(JoinError, match="do not increase"):
+        join_rows(loaded, rec, robot)
+    del robot["u_s"]
+    with pytest.raises(JoinError, match="no column u_s"):
+        join_rows(loaded, rec, robot)
 
 def test_terms_digest_follows_the_controller_not_the_operator():
     path = scenario_dir() / "bilateral5b-self-correcting-sine.yaml"
@@ -187,6 +236,54 @@ def test_bilateral5b_over_udp_ends_as_in_one_process(tmp_path):
     rows = np.genfromtxt(tmp_path / "robot" / "robot.csv", delimiter=",", names=True)
     assert np.nanmax(np.abs(rows["f_env"])) > 1.0
     assert np.isfinite(rows["u_s"]).sum() == rj["slave_cycles"]
+    # hil join: the slave's own values at the master's cycles, the metrics on them
+    j = subprocess.run([HIL, "join", str(tmp_path / "master"), str(tmp_path / "robot")],
+                       capture_output=True, text=True, timeout=TIMEOUT)
+    assert j.returncode == 0, j.stdout + j.stderr
+    assert "on truth" in j.stdout and "position_error_rms_m" in j.stdout
+    jr = json.loads((tmp_path / "master" / "joined" / "run.json").read_text())
+    assert jr["joined"]["session"] == rj["session"] == run["link"]["session"]
+    # every slave cycle the robot ran is either at a master cycle or past the master's last
+    # (the master's world runs behind the robot's by the deadlines the master missed)
+    jj = jr["joined"]
+    assert jj["matched_cycles"] + jj["robot_cycles_unpaired"] == rj["slave_cycles"]
+    assert jj["paired_on"] == "wall clock"
+    assert jj["matched_cycles"] > 0.5 * loaded.cfg.cycles
+    assert jj["master_missed_cycles"] == run["timing"]["missed_cycles"]
+    assert jr["metrics_as_received"] == run["metrics"]
+    assert jr["metrics"]["position_error_rms_m"] is not None
+    joined = np.genfromtxt(tmp_path / "master" / "joined" / "samples.csv", delimiter=",",
+                           names=True)
+    # each master cycle at its place on the wall clock (after the deadlines it missed)
+    missed = np.loadtxt(tmp_path / "master" / "missed_deadlines.csv", delimiter=",",
+                        skiprows=1, ndmin=2)
+    assert missed[:, 1].sum() == run["timing"]["missed_cycles"]
+    slot = wall_slots(loaded.cfg.cycles, missed)
+    by_cycle = {int(c): i for i, c in enumerate(rows["slave_cycle"]) if c >= 0}
+    pairs = [(j, by_cycle[s]) for j, s in enumerate(slot) if s in by_cycle]
+    assert len(pairs) == jj["matched_cycles"]
+    j, i = np.array(pairs).T
+    for c in ("x_s", "f_env", "u_s"):
+        np.testing.assert_allclose(joined[c][j], rows[c][i], rtol=1e-8, atol=1e-12, err_msg=c)
+    assert np.isnan(np.delete(joined["x_s"], j)).all()
+    again = subprocess.run([HIL, "join", str(tmp_path / "master"), str(tmp_path / "robot")],
+                           capture_output=True, text=True, timeout=TIMEOUT)
+    assert again.returncode == 2 and "holds a recording; add --force" in again.stderr
+    # another session's robot directory, a one-process run, the master's own directory
+    other = tmp_path / "other-robot"
+    other.mkdir()
+    (other / "robot.csv").write_text((tmp_path / "robot" / "robot.csv").read_text())
+    (other / "robot.json").write_text(json.dumps({**rj, "session": "0123456789abcdef"}))
+    one = tmp_path / "one"
+    subprocess.run([HIL, "run", SCENARIO, "--out", str(one), "--no-plots", "--quiet",
+                    "--set", "duration_s=3"], capture_output=True, timeout=TIMEOUT)
+    for args, why in (((tmp_path / "master", other), "session 0123456789abcdef, the master's"),
+                      ((one, tmp_path / "robot"), "not the master of a split bilateral run"),
+                      ((tmp_path / "master", tmp_path / "robot", "--out",
+                        tmp_path / "master", "--force"), "is one of the recordings joined")):
+        bad = subprocess.run([HIL, "join", *map(str, args)], capture_output=True, text=True,
+                             timeout=TIMEOUT)
+        assert bad.returncode == 2 and why in bad.stderr, bad.stderr
 
 
 @pytest.mark.parametrize("robot_scenario, sets, why", [

@@ -108,6 +108,21 @@ def eprint(*a: object) -> None:
     print(*a, file=sys.stderr)
 
 
+def run_on_recordings(call, first_path: str, errors: tuple[type[Exception], ...]):
+    """Run ``call()`` (a verb's work on recordings on disk, returning ``(result, warnings)``):
+    ``errors`` and an ``OSError`` become BadInput naming the file (``first_path`` where the
+    error names none); each warning is printed to stderr. Returns the result."""
+    try:
+        result, warnings = call()
+    except errors as exc:
+        raise BadInput(str(exc)) from None
+    except OSError as exc:
+        raise BadInput(f"{exc.filename or first_path}: {exc.strerror or exc}") from None
+    for w in warnings:
+        eprint(f"warning: {w}")
+    return result
+
+
 def refuse_bilateral(config: str, verb: str) -> None:
     """BadInput for a bilateral scenario given to a verb that takes one drive (``hil probe``,
     ``hil identify``): it names two drive files, to give one at a time."""

@@ -1,7 +1,7 @@
 """``hil export RUN_DIR --to mcap|parquet|csv``: a recording made before, in another format."""
 from __future__ import annotations
 
-from hil.cli.common import BadInput, eprint
+from hil.cli.common import run_on_recordings
 
 
 def register(sub) -> None:
@@ -18,13 +18,7 @@ def run(args) -> int:
     from hil.outputs.export import ExportError, export
     from hil.recorder import RecordingError
 
-    try:
-        target, warnings = export(args.run_dir, args.to, args.out, args.force)
-    except (ExportError, RecordingError) as exc:
-        raise BadInput(str(exc)) from None
-    except OSError as exc:
-        raise BadInput(f"{exc.filename or args.run_dir}: {exc.strerror or exc}") from None
-    for w in warnings:
-        eprint(f"warning: {w}")
+    target = run_on_recordings(lambda: export(args.run_dir, args.to, args.out, args.force),
+                               args.run_dir, (ExportError, RecordingError))
     print(f"exported: {target}")
     return 0

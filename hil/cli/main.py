@@ -16,7 +16,7 @@ import signal
 import sys
 
 VERBS = ("run", "check", "scenarios", "plot", "export", "report", "servo", "hub", "sweep", "probe",
-         "identify", "robot")
+         "identify", "robot", "join")
 EXIT_INTERNAL = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hil.cli.common import BadInput, eprint
+from hil.cli.common import BadInput, eprint, run_on_recordings
 
 
 def register(sub) -> None:
@@ -29,14 +29,8 @@ def run(args) -> int:
     if _is_bilateral(d):
         return _plot_bilateral(d)
     warnings: list[str] = []
-    try:
-        files, truncated, rows = plot_run(d, warnings)
-    except RecordingError as exc:
-        raise BadInput(str(exc)) from None
-    except OSError as exc:
-        raise BadInput(f"{d}: {exc.strerror or exc}: {exc.filename or ''}") from None
-    for w in warnings:
-        eprint(f"warning: {w}")
+    files, truncated, rows = run_on_recordings(lambda: (plot_run(d, warnings), warnings),
+                                               str(d), (RecordingError,))
     if truncated:
         print(f"warning: {d} is a truncated recording ({rows} rows): the run did not finish "
               f"writing it")

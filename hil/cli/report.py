@@ -1,7 +1,7 @@
 """``hil report RUN_DIR|SWEEP_DIR``: one self-contained interactive HTML file (Bokeh)."""
 from __future__ import annotations
 
-from hil.cli.common import BadInput
+from hil.cli.common import run_on_recordings
 
 
 def register(sub) -> None:
@@ -15,11 +15,7 @@ def run(args) -> int:
     from hil.outputs.report import ReportError, write_report
     from hil.recorder import RecordingError
 
-    try:
-        path = write_report(args.run_dir, args.out)
-    except (ReportError, RecordingError) as exc:
-        raise BadInput(str(exc)) from None
-    except OSError as exc:
-        raise BadInput(f"{exc.filename or args.run_dir}: {exc.strerror or exc}") from None
+    path = run_on_recordings(lambda: (write_report(args.run_dir, args.out), []), args.run_dir,
+                             (ReportError, RecordingError))
     print(f"report: {path}")
     return 0

@@ -54,7 +54,7 @@ from hil.bilateral_session import (
 from hil.clock import RealtimeClock
 from hil.link import protocol as P
 from hil.link.impair import STAMPS, Impairment
-from hil.node.common import bilateral_terms, split_loop
+from hil.node.common import MISSED_FILE, bilateral_terms, split_loop
 from hil.node.link_client import LinkClient, LinkError
 from hil.session import (
     HOST_STALL_FRACTION,
@@ -124,6 +124,7 @@ def run_bilateral_split(loaded: bl.LoadedBilateral, out_dir: str | Path | None =
     outcome, reason, failed = "completed", "", None
     arming: dict = {"skipped": "not reached"}
     rt_warnings: list[str] = []
+    missed_at: list[tuple[int, int]] = []
     wall0 = time.perf_counter()
     hold = arming_hold_force(loaded.master, cfg.realtime.arming_force)
 
@@ -150,7 +151,7 @@ def run_bilateral_split(loaded: bl.LoadedBilateral, out_dir: str | Path | None =
                 wall0 = time.perf_counter()
                 outcome, reason = _cycles(loaded, loop, stages, client, imp, clock,
                                           watched["master"], stream, _check_signal,
-                                          link_watch)
+                                          link_watch, missed_at)
         except _Interrupted as exc:
             outcome, reason = "interrupted", f"signal {exc}"
         except KeyboardInterrupt:
@@ -199,6 +200,7 @@ def run_bilateral_split(loaded: bl.LoadedBilateral, out_dir: str | Path | None =
         if out_dir is not None:
             from hil.recorder import sanitize
 
+            _write_missed(Path(out_dir) / MISSED_FILE, missed_at)
             (Path(out_dir) / "run.json").write_text(
                 json.dumps(sanitize(summary), indent=2, default=_json_default, allow_nan=False)
                 + "\n")
@@ -211,12 +213,22 @@ def run_bilateral_split(loaded: bl.LoadedBilateral, out_dir: str | Path | None =
     return BilateralRunResult(outcome, reason, summary, rec, OUTCOME_EXIT[outcome], failed)
 
 
+def _write_missed(path: Path, missed_at: list[tuple[int, int]]) -> None:
+    """:data:`MISSED_FILE`: the master's cycles that came late by whole periods, with how
+    many deadlines were missed just before each (``hil join`` puts each master cycle at its
+    place on the wall clock with them)."""
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write("cycle,missed\n")
+        fh.writelines(f"{k},{m}\n" for k, m in missed_at)
+
+
 def _cycles(loaded, loop, stages: SplitStages, client: LinkClient, imp: Impairment,
             clock: RealtimeClock, drive: _Watched, stream, check_signal,
-            link_watch: StaleWatchdog) -> tuple[str, str]:
+            link_watch: StaleWatchdog, missed_at: list) -> tuple[str, str]:
     """The master's cycles over the link: (outcome, stop_reason). ``link_watch``: the
     watchdog on the robot node's feedback (``safety.watchdog_cycles`` of the master's
-    drive file), as the single-axis master's."""
+    drive file), as the single-axis master's; ``missed_at`` gets (cycle, deadlines missed
+    just before it) for each cycle that came late by whole periods."""
     cfg = loaded.cfg
     ts, n = cfg.sample_time_s, cfg.cycles
     m = loop.m
@@ -233,6 +245,8 @@ def _cycles(loaded, loop, stages: SplitStages, client: LinkClient, imp: Impairme
     while k < n:
         check_signal()
         missed = clock.wait()
+        if missed:
+            missed_at.append((k, missed))
         stalled = missed > 0 or clock.last_lateness_s > host_slack
         drive.pacer.stalled = stalled
         tk = k * ts

@@ -36,7 +36,7 @@ from hil.node.robot import RobotNode, _MasterBye
 
 #: robot.csv columns of the slave
 SLAVE_COLUMNS = ("t", "x_s", "v_s", "f_applied", "f_dis", "f_hat_s", "f_env", "u_s",
-                 "applied_seq", "command_age_cycles", "fresh")
+                 "applied_seq", "command_age_cycles", "fresh", "slave_cycle")
 FWD = P.BILATERAL_FWD
 BWD = P.BILATERAL_BWD
 #: the backward packet's fields the arming feedback sets (the rest 0: hil.bilateral._cycles)
@@ -128,7 +128,8 @@ class BilateralRobotNode(RobotNode):
                     self.slave_rows += 1
                 else:
                     v_s, fh_s, u_s, f_dis = 0.0, 0.0, math.nan, 0.0
-                self._record_slave(t, fb, v_s, f, f_dis, fh_s, u_s, applied_seq, age / ts)
+                self._record_slave(t, fb, v_s, f, f_dis, fh_s, u_s, applied_seq, age / ts,
+                                   k - k0 if armed else -1)
                 if stop:
                     drive.command(0.0)
                     return "safety_stop", stop, 0.0
@@ -147,10 +148,14 @@ class BilateralRobotNode(RobotNode):
         if not int(payload[FWD + 1]) & P.CMD_ARMING:
             self._began = True
 
-    def _record_slave(self, t, fb, v_s, f, f_dis, fh_s, u_s, applied_seq, stale) -> None:
+    def _record_slave(self, t, fb, v_s, f, f_dis, fh_s, u_s, applied_seq, stale,
+                      slave_cycle) -> None:
+        """One robot.csv row; ``slave_cycle`` the cycle of the slave's stages, counted on this
+        node's wall clock from the master's first cycle (its plant's time in periods: a missed
+        deadline is skipped by the drive too); -1 while arming."""
         r = self._rows[self._nrows]
         r[:] = (t, fb.position_m, v_s, f, f_dis, fh_s, fb.contact_force_N, u_s, applied_seq,
-                stale, 1.0 if fb.fresh else 0.0)
+                stale, 1.0 if fb.fresh else 0.0, slave_cycle)
         self._nrows += 1
         if self._nrows == len(self._rows):
             self._flush(keep_open=True)

@@ -23,6 +23,9 @@ def terms_text(ts: float) -> str:
     return f"protocol {VERSION}, architecture {archs}, sample time {ts * 1e3:g} ms"
 
 
+#: the split bilateral master's missed deadlines, by cycle (beside its run.json)
+MISSED_FILE = "missed_deadlines.csv"
+
 def bilateral_terms(loaded) -> bytes:
     """The terms digest of a bilateral scenario (``hil.bilateral.LoadedBilateral``): what the
     slave's half of the law on the robot node and the master's half must share (the

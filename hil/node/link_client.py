@@ -70,6 +70,8 @@ class LinkClient:
         self._nrtt = 0
         self.robot_bye = ""
         self.robot_watchdog = 0
+        #: the session id the robot node gave (None before the handshake)
+        self.session: int | None = None
 
     def open(self) -> Transport:
         self.transport = master_transport(self.link.robot, self.link.bind, self.psk)
@@ -139,6 +141,7 @@ class LinkClient:
                     key = P.session_key(self.psk, nonce, robot_nonce, d.session)
                     t.set_session(d.session, key, arr.source)
                     self.robot_watchdog = int(watchdog)
+                    self.session = d.session
                     log.info("attached to robot node %s (session %016x)", link.robot, d.session)
                     return
 
@@ -245,7 +248,8 @@ class LinkClient:
         r = r[np.isfinite(r)]
         out = {"transport": self.transport.stats() if self.transport else {},
                "impairment": impairment, "robot": self.link.robot, "robot_bye": self.robot_bye,
-               "note": note, "link_rtt_samples": int(r.size)}
+               "note": note, "link_rtt_samples": int(r.size),
+               "session": f"{self.session:016x}" if self.session is not None else None}
         if r.size:
             med, p99 = np.percentile(r, [50, 99])
             out.update({"link_rtt_median_s": float(med), "link_rtt_p99_s": float(p99),

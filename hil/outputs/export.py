@@ -60,7 +60,7 @@ def export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
 
     known = tuple(dict.fromkeys(ALL_COLUMNS + BIL))
     rec = read_recording(src, known=known)
-    source = _source_file(src)
+    source = source_file(src)
     if source is not None and target.resolve() == source.resolve():
         raise ExportError(f"{target}: is the recording itself (already {fmt})")
     if target.exists() and not force:
@@ -74,7 +74,7 @@ def export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
             table[:len(v), j] = v[:n]
     out.mkdir(parents=True, exist_ok=True)
     header = dict(rec.meta)
-    _write(out, fmt, table, layout, header)
+    write_table(out, fmt, table, layout, header)
     if out.resolve() != src.resolve() and (src / RUN_JSON).is_file() and (
             force or not (out / RUN_JSON).exists()):
         shutil.copyfile(src / RUN_JSON, out / RUN_JSON)
@@ -85,7 +85,7 @@ def export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
     return target, warnings
 
 
-def _source_file(src: Path) -> Path | None:
+def source_file(src: Path) -> Path | None:
     """The samples file read_recording reads (the first of parquet, csv, mcap)."""
     for fmt in ("parquet", "csv", "mcap"):
         if (src / SAMPLES_FILE[fmt]).is_file():
@@ -93,7 +93,9 @@ def _source_file(src: Path) -> Path | None:
     return None
 
 
-def _write(out: Path, fmt: str, table: np.ndarray, layout: Layout, header: dict) -> None:
+def write_table(out: Path, fmt: str, table: np.ndarray, layout: Layout, header: dict) -> None:
+    """``table`` (rows x ``layout.columns``) as the samples file of ``fmt`` in ``out``, by the
+    session's own writers; ``header`` (run.json) goes into an MCAP's stop event."""
     if fmt == "csv" and layout.kind == "bilateral":
         from hil.bilateral_session import write_samples
 

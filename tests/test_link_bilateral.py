@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ from hil.bilateral._cycles import SplitStages
 from hil.bilateral_session import open_axes, run_bilateral
 from hil.link import protocol as P
 from hil.node.common import bilateral_terms, split_loop
-from hil.node.join import FROM_ROBOT, JoinError, join_rows, wall_slots
+from hil.node.join import FROM_ROBOT, JoinError, _read_missed, join_rows, wall_slots
 from hil.scenarios import scenario_dir
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -173,6 +174,19 @@ def test_join_leaves_missed_cycles_empty_and_refuses_cycles_out_of_order():
     with pytest.raises(JoinError, match="no column u_s"):
         join_rows(loaded, rec, robot)
 
+
+def test_a_master_that_missed_no_deadline_has_an_empty_missed_file_read_without_a_warning(
+        tmp_path):
+    path = tmp_path / "missed_deadlines.csv"
+    path.write_text("cycle,missed\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _read_missed(path).shape == (0, 2)
+    path.write_text("cycle,missed\n3,2\n7,1\n")
+    np.testing.assert_array_equal(_read_missed(path), [[3, 2], [7, 1]])
+    assert _read_missed(tmp_path / "absent.csv") is None
+
+
 def test_terms_digest_follows_the_controller_not_the_operator():
     path = scenario_dir() / "bilateral5b-self-correcting-sine.yaml"
     base = bilateral_terms(bl.load_bilateral(path))
@@ -255,8 +269,7 @@ def test_bilateral5b_over_udp_ends_as_in_one_process(tmp_path):
     joined = np.genfromtxt(tmp_path / "master" / "joined" / "samples.csv", delimiter=",",
                            names=True)
     # each master cycle at its place on the wall clock (after the deadlines it missed)
-    missed = np.loadtxt(tmp_path / "master" / "missed_deadlines.csv", delimiter=",",
-                        skiprows=1, ndmin=2)
+    missed = _read_missed(tmp_path / "master" / "missed_deadlines.csv")  # none on a quiet host
     assert missed[:, 1].sum() == run["timing"]["missed_cycles"]
     slot = wall_slots(loaded.cfg.cycles, missed)
     by_cycle = {int(c): i for i, c in enumerate(rows["slave_cycle"]) if c >= 0}

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -128,11 +129,20 @@ def join_rows(loaded, master_rec: np.ndarray, robot: dict[str, np.ndarray],
     return Joined(rec, int(k.size), int(s.size - k.size), metrics)
 
 
+def _genfromtxt(source, skip_header: int = 0) -> np.ndarray:
+    """A CSV's numbers, rows cut short left out; a file of no rows (a header alone: a run that
+    missed no deadline) is an empty array, without numpy's warning."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*Empty input file", category=UserWarning)
+        return np.genfromtxt(source, delimiter=",", skip_header=skip_header,
+                             invalid_raise=False, ndmin=2)
+
+
 def _read_missed(path: Path) -> np.ndarray | None:
     """The master's missed_deadlines.csv as rows of (cycle, missed); None without it."""
     if not path.is_file():
         return None
-    data = np.genfromtxt(path, delimiter=",", skip_header=1, invalid_raise=False, ndmin=2)
+    data = _genfromtxt(path, skip_header=1)
     return data.reshape(-1, 2) if data.size else np.zeros((0, 2))
 
 
@@ -141,7 +151,7 @@ def read_robot_csv(path: Path) -> dict[str, np.ndarray]:
     try:
         with open(path, encoding="utf-8") as fh:
             header = fh.readline().strip().split(",")
-            data = np.genfromtxt(fh, delimiter=",", invalid_raise=False, ndmin=2)
+            data = _genfromtxt(fh)
     except OSError as exc:
         raise JoinError(f"{path}: {exc.strerror or exc}") from None
     if header == [""] or data.size == 0:

@@ -1,6 +1,4 @@
-"""``python -m hil``: the ``hil`` command (:mod:`hil.cli.main`)."""
-import sys
+"""``python -m hil``: the ``hil`` command (:func:`hil.cli.main.console`)."""
+from hil.cli.main import console
 
-from hil.cli.main import main
-
-sys.exit(main())
+console()

@@ -166,9 +166,56 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERNAL
 
 
+def console() -> None:
+    """The ``hil`` command (and ``python -m hil``): :func:`main`, then the process ends with
+    its exit code.
+
+    A process that read or wrote a recording holds Apache Arrow's thread pools, which Arrow
+    tears down in a C++ static destructor that races its own workers: on a busy host about one
+    exit in a hundred aborts after the work is done ("terminate called without an active
+    exception", SIGABRT; apache/arrow#34314 and #39862). Once pyarrow is loaded, the exit
+    therefore does what the interpreter's own exit does (non-daemon threads joined, atexit
+    handlers run, every file still open flushed, stdout and stderr too) and ends with
+    ``os._exit``, which skips those destructors.
+    """
+    rc = main()
+    if "pyarrow" not in sys.modules:
+        sys.exit(rc)
+    exit_without_static_destructors(rc)
+
+
+def exit_without_static_destructors(rc: int) -> None:
+    """End the process as the interpreter would, less C++ static destructors (see
+    :func:`console`)."""
+    import atexit
+    import threading
+
+    shutdown = getattr(threading, "_shutdown", None)  # joins non-daemon threads, runs
+    if shutdown is not None:                         # threading's own atexit list
+        shutdown()
+    else:  # pragma: no cover - every CPython this supports has it
+        for t in threading.enumerate():
+            if t is not threading.main_thread() and not t.daemon:
+                t.join()
+    atexit._run_exitfuncs()
+    import gc
+    import io
+
+    gc.collect()  # what only a cycle held is finalized (and a file there closed)
+    writers = (io.TextIOWrapper, io.BufferedWriter, io.BufferedRandom)
+    still_open = [o for o in gc.get_objects() if isinstance(o, writers) and not o.closed]
+    for stream in [*still_open, sys.stdout, sys.stderr]:
+        try:
+            if stream is not None:
+                stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(rc)
+
+
 def _eprint(text: str) -> None:
     print(text, file=sys.stderr)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -22,6 +22,8 @@ with tempfile.TemporaryDirectory() as d:
     # the recording is complete (read back decimated, after the peak of the run was taken)
     rows = read_recording(d, columns=("t",), max_rows=1000).rows
 print(json.dumps({{"outcome": res.outcome, "cycles": n, "rows": rows, "peak_kib": peak}}))
+from hil.cli.main import exit_without_static_destructors  # as hil ends (hil.cli.main.console)
+exit_without_static_destructors(0)
 """
 
 

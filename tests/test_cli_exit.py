@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 from importlib.metadata import entry_points
+from pathlib import Path
 
 import pytest
 
@@ -27,6 +28,10 @@ SCRIPT = textwrap.dedent("""
     atexit.register(lambda: (out / "atexit").write_text("ran"))
     kept = open(out / "open.txt", "w")  # never closed: its buffer is flushed at the end
     kept.write("written, not closed")
+    class Placeholder:  # as canopen's Network placeholder: every attribute raises
+        def __getattribute__(self, name):
+            raise RuntimeError("no network assigned")
+    placeholder = Placeholder()
     sys.stdout.write("partial line, no newline, still buffered")
     sys.argv = ["hil", "check", str(out / "missing.yaml")]
     from hil.cli.main import console
@@ -51,3 +56,18 @@ def test_console_ends_the_process_as_the_interpreter_would(tmp_path, arrow):
 def test_the_hil_command_is_the_console_entry():
     (hil,) = entry_points(group="console_scripts", name="hil")
     assert hil.load() is cli_main.console
+
+
+def test_the_readme_main_job_exits_0_with_its_plots(tmp_path):
+    """``make demo``'s command, shortened: a CANopen drive in process (canopen's objects on
+    the heap) and plots drawn from the recording read back (pyarrow loaded), so it ends
+    through the exit above."""
+    root = Path(__file__).resolve().parent.parent
+    hil = Path(sys.executable).with_name("hil")
+    p = subprocess.run([str(hil), "run", "thesis7-self-correcting-sine", "--drive",
+                        str(root / "configs" / "drives" / "virtual-servo-inprocess.yaml"),
+                        "--out", str(tmp_path / "demo"), "--set", "duration_s=2"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+    assert "completed" in p.stdout
+    assert len(list((tmp_path / "demo").glob("*.png"))) == 4

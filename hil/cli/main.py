@@ -188,6 +188,8 @@ def exit_without_static_destructors(rc: int) -> None:
     """End the process as the interpreter would, less C++ static destructors (see
     :func:`console`)."""
     import atexit
+    import gc
+    import io
     import threading
 
     shutdown = getattr(threading, "_shutdown", None)  # joins non-daemon threads, runs
@@ -198,17 +200,19 @@ def exit_without_static_destructors(rc: int) -> None:
             if t is not threading.main_thread() and not t.daemon:
                 t.join()
     atexit._run_exitfuncs()
-    import gc
-    import io
-
-    gc.collect()  # what only a cycle held is finalized (and a file there closed)
     writers = (io.TextIOWrapper, io.BufferedWriter, io.BufferedRandom)
-    still_open = [o for o in gc.get_objects() if isinstance(o, writers) and not o.closed]
+    try:
+        gc.collect()  # what only a cycle held is finalized (and a file there closed)
+        # type(), not isinstance(): a proxy may raise on any attribute, __class__ too
+        # (canopen's Network placeholder does)
+        still_open = [o for o in gc.get_objects() if issubclass(type(o), writers)]
+    except Exception:  # noqa: BLE001 - a finalizer that raises: the exit goes on
+        still_open = []
     for stream in [*still_open, sys.stdout, sys.stderr]:
         try:
-            if stream is not None:
+            if stream is not None and not stream.closed:
                 stream.flush()
-        except (OSError, ValueError):
+        except Exception:  # noqa: BLE001 - a stream that cannot flush: the others still do
             pass
     os._exit(rc)
 
